@@ -1,40 +1,50 @@
 """The one ``cadrecon`` entry point.
 
-``fit | validate | test | predict`` go to LightningCLI; every other command is a plain function
-whose signature and docstring jsonargparse turns into a parser. Only the module of the command
-group that was asked for is imported, so ``cadrecon cad ...`` never pays for torch/Lightning.
+``fit | validate | test | predict`` go to LightningCLI (YAML configs, dotted overrides).
+Every other command group lives in its pipeline stage as a ``commands`` module exposing
+``register(subparsers)``, which adds argparse sub-commands whose ``run`` default is a plain
+Python function taking the parsed options as keyword arguments (so scripts can call it too).
+Only the module of the group that was asked for is imported: ``cadrecon cad ...`` never pays
+for torch or Lightning, ``cadrecon --help`` pays for nothing.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import sys
-from typing import Callable, Dict, List, Optional
+from typing import Dict, List, Optional
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
-# group -> (module, {command: function name}); a group with a single entry under "" is a leaf.
-TOOL_COMMANDS: Dict[str, tuple[str, Dict[str, str]]] = {
-    "cad": ("cadrecon.cad.commands", {
-        "vectorize": "vectorize", "build": "build", "synth": "synth", "stats": "stats"}),
+# group -> (module exposing register(subparsers), one-line summary)
+TOOL_GROUPS: Dict[str, tuple[str, str]] = {
+    "cad": ("cadrecon.cad.commands", "CAD programs: vectorize DeepCAD json, build solids, synthesize, statistics"),
 }
 
 
 def _usage() -> str:
-    lines = ["usage: cadrecon COMMAND [ARGS]", "", "commands:"]
-    lines += [f"  {c:<12} (LightningCLI; -c CONFIG, --help)" for c in LIGHTNING_COMMANDS]
-    for group, (_, cmds) in TOOL_COMMANDS.items():
-        sub = " | ".join(c for c in cmds if c) or ""
-        lines.append(f"  {group:<12} {sub}")
+    lines = ["usage: cadrecon COMMAND [ARGS] (cadrecon COMMAND --help for details)", "", "commands:"]
+    lines += [f"  {c:<12} train/evaluate through LightningCLI: -c CONFIG [--section.key=value ...]"
+              for c in LIGHTNING_COMMANDS]
+    lines += [f"  {group:<12} {summary}" for group, (_, summary) in TOOL_GROUPS.items()]
     return "\n".join(lines)
 
 
-def _load(group: str) -> Dict[str, Callable] | Callable:
-    module_name, cmds = TOOL_COMMANDS[group]
+def build_group_parser(group: str) -> argparse.ArgumentParser:
+    """The argparse parser of one tool group (imports that group's module only)."""
+    module_name, summary = TOOL_GROUPS[group]
+    parser = argparse.ArgumentParser(prog=f"cadrecon {group}", description=summary)
     module = importlib.import_module(module_name)
-    if list(cmds) == [""]:
-        return getattr(module, cmds[""])
-    return {name: getattr(module, fn) for name, fn in cmds.items()}
+    module.register(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
+    return parser
+
+
+def run_group(group: str, argv: List[str]) -> object:
+    options = vars(build_group_parser(group).parse_args(argv))
+    options.pop("command", None)
+    run = options.pop("run")
+    return run(**options)
 
 
 def main(argv: Optional[List[str]] = None) -> None:
@@ -42,20 +52,16 @@ def main(argv: Optional[List[str]] = None) -> None:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return
-    command = argv[0]
+    command, rest = argv[0], argv[1:]
     if command in LIGHTNING_COMMANDS:
         from cadrecon.train import run_lightning_cli
 
         run_lightning_cli(argv)
         return
-    if command not in TOOL_COMMANDS:
+    if command not in TOOL_GROUPS:
         print(f"cadrecon: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
-
-    from jsonargparse import CLI
-
-    target = _load(command)
-    CLI(target, args=argv[1:], prog=f"cadrecon {command}", as_positional=True)
+    run_group(command, rest)
 
 
 if __name__ == "__main__":
