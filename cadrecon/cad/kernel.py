@@ -1,0 +1,263 @@
+"""B-Rep kernel: geometry IR (:mod:`cadrecon.cad.geometry`) -> OpenCASCADE solid.
+
+The solid is built with the same OCCT calls, in the same order, as DeepCAD's
+``cadlib/visualize.py`` (``create_CAD`` / ``create_by_extrude`` / ``create_profile_face``), so a
+program gives DeepCAD's solid, its failures included:
+
+* the sketch plane is ``gp_Pln(gp_Ax3(origin, normal, x_axis))``; local points map to 3-D as
+  ``origin + u * x_axis + v * y_axis``;
+* zero-length lines (``np.allclose(start, end)``) are skipped, lines are ``MakeEdge(p0, p1)``,
+  circles ``gp_Circ(gp_Ax2(center, normal), |r|)``, arcs ``GC_MakeArcOfCircle(start, mid, end)``;
+* the first loop is the outer wire of ``BRepBuilderAPI_MakeFace``, every other loop is added
+  reversed, as a hole;
+* one prism along ``normal * e1``; Symmetric fuses a second prism along ``-normal * e1``, TwoSides
+  one along ``-normal * e2`` (two prisms and a fuse, not one longer prism: same solid as DeepCAD,
+  including its seam edges and its failures);
+* the first extrusion is the body whatever its operation; NewBody/Join fuse, Cut cuts, Intersect
+  takes the common part.
+
+Where DeepCAD builds silently but the result is not one valid solid (open wire, BRepCheck failure,
+several or no solids) the build still returns the shape, so the evaluation protocol can sample it
+as DeepCAD does, and :class:`BuildResult` says what is wrong; ``strict=True`` raises instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, List, Optional, TypeVar
+
+import numpy as np
+from OCP.BRep import BRep_Tool
+from OCP.BRepAlgoAPI import BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse
+from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace, BRepBuilderAPI_MakeWire
+from OCP.BRepCheck import BRepCheck_Analyzer
+from OCP.BRepGProp import BRepGProp
+from OCP.BRepPrimAPI import BRepPrimAPI_MakePrism
+from OCP.GC import GC_MakeArcOfCircle
+from OCP.GProp import GProp_GProps
+from OCP.TopAbs import TopAbs_SOLID
+from OCP.TopExp import TopExp_Explorer
+from OCP.TopoDS import TopoDS, TopoDS_Edge, TopoDS_Face, TopoDS_Shape, TopoDS_Wire
+from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Vec
+
+from cadrecon.cad import constants as C
+from cadrecon.cad.geometry import ArcGeom, CircleGeom, CurveGeom, ExtrudeGeom, LineGeom, PlaneGeom, ProgramGeom
+
+T = TypeVar("T")
+
+
+class KernelError(ValueError):
+    """A program that the kernel cannot turn into a solid; ``reason`` says where and why.
+
+    Subclasses ``ValueError`` because ``cadrecon/cad/errors.py`` (the representation's
+    ``CadError``) did not exist yet when the kernel was written.
+    """
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class InvalidSolidError(KernelError):
+    """Strict mode: the program built, but not into one valid solid with closed wires."""
+
+
+class EmptyShapeError(KernelError):
+    """The shape has no geometry to mesh or sample (void bounding box, no triangles)."""
+
+
+@dataclass
+class BuildResult:
+    """The built shape and what is known about its validity.
+
+    ``reason`` is None exactly when the shape is one BRepCheck-valid solid built from closed
+    wires (``ok``); otherwise it lists every problem found.
+    """
+
+    shape: TopoDS_Shape
+    n_solids: int
+    valid: bool  # BRepCheck_Analyzer(shape).IsValid() on the final shape
+    wires_closed: bool  # every profile loop of every extrusion is a closed wire
+    reason: Optional[str] = None
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+
+def occt_call(what: str, call: Callable[[], T]) -> T:
+    """Run one OCCT call, turning any failure into a KernelError naming ``what``.
+
+    OCP maps every OCCT exception type to its own class deriving from ``Exception`` directly
+    (not from a common OCCT base), so only ``Exception`` catches them all.
+    """
+    try:
+        return call()
+    except KernelError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - see docstring
+        message = str(exc).strip()
+        raise KernelError(f"{what}: {type(exc).__name__}{': ' + message if message else ''}") from exc
+
+
+def _point(plane: PlaneGeom, uv: np.ndarray) -> gp_Pnt:
+    return gp_Pnt(*(float(c) for c in plane.to_3d(uv)))
+
+
+def _direction(vector: np.ndarray) -> gp_Dir:
+    return gp_Dir(*(float(c) for c in vector))
+
+
+def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> Optional[TopoDS_Edge]:
+    """One sketch curve as an edge in 3-D; None for a zero-length line, which DeepCAD skips."""
+    if isinstance(curve, LineGeom):
+        if np.allclose(curve.start, curve.end):
+            return None
+        start, end = _point(plane, curve.start), _point(plane, curve.end)
+        return occt_call(f"{where} (line)", lambda: BRepBuilderAPI_MakeEdge(start, end).Edge())
+    if isinstance(curve, CircleGeom):
+        center = _point(plane, curve.center)
+        radius = abs(float(curve.radius))
+
+        def make_circle() -> TopoDS_Edge:
+            return BRepBuilderAPI_MakeEdge(gp_Circ(gp_Ax2(center, _direction(plane.normal)), radius)).Edge()
+
+        return occt_call(f"{where} (circle)", make_circle)
+    if isinstance(curve, ArcGeom):
+        start, mid, end = (_point(plane, p) for p in (curve.start, curve.mid, curve.end))
+        return occt_call(f"{where} (arc)",
+                     lambda: BRepBuilderAPI_MakeEdge(GC_MakeArcOfCircle(start, mid, end).Value()).Edge())
+    raise KernelError(f"{where}: unknown curve type {type(curve).__name__}")
+
+
+def _wire(loop: List[CurveGeom], plane: PlaneGeom, where: str) -> TopoDS_Wire:
+    builder = BRepBuilderAPI_MakeWire()
+    for k, curve in enumerate(loop):
+        edge = _edge(curve, plane, f"{where}, curve {k}")
+        if edge is not None:
+            occt_call(f"{where}, curve {k}: joining the wire", lambda: builder.Add(edge))
+    return occt_call(f"{where}: wire", builder.Wire)
+
+
+def _check_finite(extrude: ExtrudeGeom, where: str) -> None:
+    """Reject NaN/inf before they reach OCCT, where they can hang an algorithm instead of failing."""
+    plane = extrude.plane
+    numbers = [plane.origin, plane.x_axis, plane.y_axis, plane.normal, extrude.extent_one, extrude.extent_two]
+    for curve in (c for loop in extrude.loops for c in loop):
+        if isinstance(curve, CircleGeom):
+            numbers += [curve.center, curve.radius]
+        elif isinstance(curve, LineGeom):
+            numbers += [curve.start, curve.end]
+        else:
+            numbers += [curve.start, curve.mid, curve.end]
+    if not all(np.all(np.isfinite(np.asarray(n, dtype=float))) for n in numbers):
+        raise KernelError(f"{where}: non-finite coordinate or extent")
+
+
+def _profile_face(extrude: ExtrudeGeom, where: str, strict: bool) -> tuple[TopoDS_Face, List[int]]:
+    """The profile face and the indices of its loops whose wire is open."""
+    if not extrude.loops:
+        raise KernelError(f"{where}: profile has no loops")
+    plane = extrude.plane
+    wires = [_wire(loop, plane, f"{where}, loop {j}") for j, loop in enumerate(extrude.loops)]
+    open_loops = [j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)]
+    if strict and open_loops:
+        raise InvalidSolidError(f"{where}: open wire in loop(s) {open_loops}")
+
+    def make_face() -> TopoDS_Face:
+        frame = gp_Pln(gp_Ax3(_point(plane, np.zeros(2)), _direction(plane.normal), _direction(plane.x_axis)))
+        builder = BRepBuilderAPI_MakeFace(frame, wires[0])
+        for hole in wires[1:]:
+            builder.Add(TopoDS.Wire_s(hole.Reversed()))
+        return builder.Face()
+
+    return occt_call(f"{where}: face", make_face), open_loops
+
+
+def _extrusion(extrude: ExtrudeGeom, where: str, strict: bool) -> tuple[TopoDS_Shape, List[int]]:
+    """The solid of one sketch-extrude (before its boolean with the body) and its open loops."""
+    _check_finite(extrude, where)
+    if extrude.extent_type not in (C.ONE_SIDE, C.SYMMETRIC, C.TWO_SIDES):
+        raise KernelError(f"{where}: unknown extent type {extrude.extent_type}")
+    face, open_loops = _profile_face(extrude, where, strict)
+
+    def make_prisms() -> TopoDS_Shape:
+        normal = gp_Vec(_direction(extrude.plane.normal))
+        forward = normal.Multiplied(float(extrude.extent_one))
+        body = BRepPrimAPI_MakePrism(face, forward).Shape()
+        if extrude.extent_type == C.SYMMETRIC:
+            body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, forward.Reversed()).Shape()).Shape()
+        elif extrude.extent_type == C.TWO_SIDES:
+            backward = normal.Reversed().Multiplied(float(extrude.extent_two))
+            body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, backward).Shape()).Shape()
+        return body
+
+    return occt_call(f"{where}: extrude", make_prisms), open_loops
+
+
+_BOOLEANS = {
+    C.NEW_BODY: BRepAlgoAPI_Fuse,
+    C.JOIN: BRepAlgoAPI_Fuse,
+    C.CUT: BRepAlgoAPI_Cut,
+    C.INTERSECT: BRepAlgoAPI_Common,
+}
+
+
+def count_solids(shape: TopoDS_Shape) -> int:
+    explorer = TopExp_Explorer(shape, TopAbs_SOLID)
+    count = 0
+    while explorer.More():
+        count += 1
+        explorer.Next()
+    return count
+
+
+def is_valid(shape: TopoDS_Shape) -> bool:
+    """BRepCheck_Analyzer's verdict (what cadquery's ``Shape.isValid`` returns)."""
+    return bool(BRepCheck_Analyzer(shape).IsValid())
+
+
+def shape_volume(shape: TopoDS_Shape) -> float:
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props)
+    return float(props.Mass())
+
+
+def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
+    """Execute a program into a shape the way DeepCAD's ``create_CAD`` does.
+
+    Raises KernelError when OCCT cannot build it (bad curve, disconnected wire, failed prism or
+    boolean, empty program). With ``strict`` it also raises InvalidSolidError when the shape is
+    not one valid solid with closed wires; otherwise that is reported in the BuildResult.
+    """
+    if not program:
+        raise KernelError("program has no extrusions")
+    open_wires: List[str] = []
+    body: Optional[TopoDS_Shape] = None
+    for i, extrude in enumerate(program):
+        where = f"extrusion {i}"
+        if extrude.operation not in _BOOLEANS:
+            raise KernelError(f"{where}: unknown operation {extrude.operation}")
+        solid, open_loops = _extrusion(extrude, where, strict)
+        open_wires += [f"{where} loop {j}" for j in open_loops]
+        if body is None:
+            body = solid
+        else:
+            boolean = _BOOLEANS[extrude.operation]
+            tool, base = solid, body
+            body = occt_call(f"{where}: {C.EXTRUDE_OPERATIONS[extrude.operation]} boolean",
+                         lambda: boolean(base, tool).Shape())
+    assert body is not None
+    n_solids = count_solids(body)
+    valid = is_valid(body)
+    problems = []
+    if open_wires:
+        problems.append("open wire: " + ", ".join(open_wires))
+    if not valid:
+        problems.append("BRepCheck reports the shape invalid")
+    if n_solids != 1:
+        problems.append(f"{n_solids} solids instead of 1")
+    reason = "; ".join(problems) or None
+    if strict and reason is not None:
+        raise InvalidSolidError(reason)
+    return BuildResult(shape=body, n_solids=n_solids, valid=valid, wires_closed=not open_wires, reason=reason)
