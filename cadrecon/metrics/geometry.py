@@ -1,0 +1,83 @@
+"""Reconstruction metrics by DeepCAD's protocol (``evaluation/evaluate_ae_cd.py``), as torchmetrics.
+
+* ``ChamferDistance`` collects one Chamfer distance per valid shape (a ``cat`` state, so DDP
+  gathers every shape) and reports DeepCAD's mean, 10%-trimmed mean and median. Values are
+  unscaled, as DeepCAD's script prints them; tables usually show them x10^3.
+* ``InvalidRate``: the share of predictions that did not give a solid with sampled points.
+"""
+
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+from torchmetrics.utilities import dim_zero_cat
+
+
+def trimmed_mean(values: Tensor) -> Tensor:
+    """DeepCAD's ``mean(sorted[int(0.1 n) : -int(0.1 n)])``: NaN when n < 10 (an empty slice)."""
+    n = values.numel()
+    cut = int(n * 0.1)
+    if cut == 0:
+        return torch.tensor(float("nan"), dtype=values.dtype, device=values.device)
+    return values.sort().values[cut:n - cut].mean()
+
+
+def median(values: Tensor) -> Tensor:
+    """numpy's median: the mean of the two middle values for an even count (torch takes the lower)."""
+    n = values.numel()
+    if n == 0:
+        return torch.tensor(float("nan"), dtype=values.dtype, device=values.device)
+    ordered = values.sort().values
+    return (ordered[(n - 1) // 2] + ordered[n // 2]) / 2
+
+
+class ChamferDistance(Metric):
+    """Mean, 10%-trimmed mean and median of per-shape Chamfer distances.
+
+    ``update(distances)`` takes the (B,) distances of the shapes that were valid (invalid ones go
+    to ``InvalidRate``). ``compute()`` -> ``{"mean", "trimmed_mean", "median"}`` (float64; NaN
+    without shapes, the trimmed mean NaN below 10 shapes, both as DeepCAD).
+    """
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.add_state("distances", default=[], dist_reduce_fx="cat")
+
+    def update(self, distances: Tensor) -> None:
+        distances = torch.as_tensor(distances, dtype=torch.float64).reshape(-1)
+        if not bool(torch.isfinite(distances).all()) or bool((distances < 0).any()):
+            raise ValueError(f"Chamfer distances must be finite and >= 0, got {distances.tolist()}")
+        self.distances.append(distances.to(self.device))
+
+    def compute(self) -> Dict[str, Tensor]:
+        values = dim_zero_cat(self.distances) if len(self.distances) else torch.zeros(0, dtype=torch.float64)
+        values = values.to(torch.float64)
+        return {"mean": values.mean(), "trimmed_mean": trimmed_mean(values), "median": median(values)}
+
+
+class InvalidRate(Metric):
+    """``n_invalid / n``. ``update(invalid)`` takes a (B,) bool tensor, True where a prediction failed."""
+
+    is_differentiable = False
+    higher_is_better = False
+    full_state_update = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.add_state("n_invalid", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+        self.add_state("n", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, invalid: Tensor) -> None:
+        invalid = torch.as_tensor(invalid, dtype=torch.bool).reshape(-1)
+        self.n_invalid += int(invalid.sum())
+        self.n += invalid.numel()
+
+    def compute(self) -> Tensor:
+        return self.n_invalid.double() / self.n  # NaN before any update
