@@ -1,0 +1,439 @@
+"""From network logits to a program that obeys DeepCAD's grammar and limits.
+
+The sequence decoder predicts, for each of its L (= MAX_TOTAL_LEN) positions, a distribution over
+the 6 commands and one over the 256 codes of every argument. Plain argmax decoding
+(:func:`argmax_decode`, DeepCAD's) can produce programs the kernel cannot even start on: a curve
+outside a loop, a sketch without an extrusion, a circle sharing a loop, a loop that cannot close.
+:func:`constrained_decode` instead walks a small automaton of the grammar and keeps, at every
+position, only the commands and codes that still lead to a complete valid program within the
+row budget, so every output passes :func:`check_program`. Where the argmax program is already
+valid it is returned unchanged.
+
+Grammar (``cadlib``'s vector layout, deepcad-format.md §2)::
+
+    program := sketch_extrude{1..MAX_N_EXT} EOS                 (<= MAX_TOTAL_LEN rows)
+    sketch_extrude := loop{1..MAX_N_LOOPS} Ext
+    loop := SOL Circle | SOL (Line|Arc){k}                      (k <= MAX_N_CURVES - 1 = 14)
+
+Loop closure. Curve start points are implicit: curve i starts where curve i-1 ends and the first
+curve starts where the last one ends, so every loop is closed as a chain by construction. What
+can still be wrong is degeneracy, so a loop of k end points e_1..e_k *closes* when every curve has
+distinct ends: e_i != e_(i-1) for i > 1 and e_1 != e_k (the first curve, from e_k to e_1). A
+two-curve loop encloses area only when it has an arc (a line out and back does not), hence the
+minimum of 2 curves with an arc and 3 with lines only. Intermediate end points may revisit e_1;
+the loop then cannot close until a later curve leaves it.
+
+Argument rules: only the arguments ``CMD_ARGS_MASK`` marks for the command are set (others -1);
+codes lie in 0..255 with arc sweep ``alpha >= 1`` (DeepCAD's ``max(..., 1)``), arc flag
+``f in {0, 1}``, circle radius ``r >= 1`` (DeepCAD clips it so), sketch scale ``s >= 1`` (0 would
+collapse the profile), ``b in 0..3``, ``u in 0..2``; the first extrusion adds material (new body or
+join, ``b in {0, 1}``: DeepCAD builds the first extrusion as the body whatever its ``b``, and its
+data has first extrusions that are joins, e.g. 00000073 whose new-body extrude has no profiles;
+a first cut or intersection has nothing to act on); an extrusion has non-zero extent (``e1`` code 128 is distance 0: one-sided and symmetric need
+``e1 != 128``, two-sided needs ``e1`` or ``e2 != 128``).
+
+What remains is geometry (self-intersecting loops, collinear polygons, booleans with nothing left),
+which only the kernel can judge.
+
+Search. A decoded program is scored by its *regret*: the sum over its rows of
+``log p(chosen) - log p(argmax)`` for the command and for the arguments that command uses (the
+argument choice is the argmax within the allowed codes, so its regret is non-zero only where a
+rule bites). Rows after the program's EOS are not scored (the command loss stops at the first EOS,
+so the network is not trained there). A beam search over the automaton keeps the ``beam_size``
+best prefixes; ``beam_size=1`` is greedy decoding. An argmax program that is valid has regret 0,
+the maximum, so it is never displaced.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from enum import Enum
+from typing import Any, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from cadrecon.cad.constants import (
+    ALL_COMMANDS,
+    ARC_IDX,
+    ARG_NAMES,
+    ARGS_DIM,
+    CIRCLE_IDX,
+    CMD_ARGS_MASK,
+    EOS_IDX,
+    EXT_IDX,
+    JOIN,
+    LINE_IDX,
+    MAX_N_CURVES,
+    MAX_N_EXT,
+    MAX_N_LOOPS,
+    MAX_TOTAL_LEN,
+    N_ARGS,
+    N_COMMANDS,
+    NEW_BODY,
+    ONE_SIDE,
+    PAD_VAL,
+    ROW_WIDTH,
+    SOL_IDX,
+    SYMMETRIC,
+    TWO_SIDES,
+)
+
+MAX_CURVES_PER_LOOP = MAX_N_CURVES - 1  # MAX_N_CURVES counts the loop's SOL row
+MIN_CURVES_WITH_ARC = 2
+MIN_CURVES_LINES_ONLY = 3
+ZERO_EXTENT_CODE = 128  # e = code / 256 * 2 - 1 is 0 exactly here
+FIRST_EXTRUSION_OPERATIONS = (NEW_BODY, JOIN)
+
+_ARG = {name: i for i, name in enumerate(ARG_NAMES)}
+X, Y, ALPHA, F, R = (_ARG[n] for n in ("x", "y", "alpha", "f", "r"))
+S, E1, E2, B, U = (_ARG[n] for n in ("s", "e1", "e2", "b", "u"))
+
+# Inclusive code range of every argument (column of the 16 args).
+ARG_LOW = np.zeros(N_ARGS, dtype=np.int64)
+ARG_HIGH = np.full(N_ARGS, ARGS_DIM - 1, dtype=np.int64)
+ARG_LOW[[ALPHA, R, S]] = 1
+ARG_HIGH[F] = 1
+ARG_HIGH[B] = 3
+ARG_HIGH[U] = 2
+
+_USED = CMD_ARGS_MASK.astype(bool)  # (6, 16)
+_CURVES = (LINE_IDX, ARC_IDX)
+
+
+@dataclass(frozen=True)
+class Violation:
+    """One broken rule of a program: ``rule`` is a stable identifier, ``row`` the 0-based row."""
+
+    rule: str
+    row: Optional[int]
+    detail: str
+
+    def __str__(self) -> str:
+        where = "program" if self.row is None else f"row {self.row}"
+        return f"{where}: {self.rule}: {self.detail}"
+
+
+class Phase(Enum):
+    BETWEEN_SKETCHES = "between sketches"  # before the first SOL or right after an Ext
+    LOOP_STARTED = "loop started"  # right after a SOL
+    CIRCLE_LOOP = "circle loop"  # the loop holds its circle
+    CURVE_LOOP = "curve loop"  # the loop holds lines/arcs
+    FINISHED = "finished"  # after the EOS
+
+
+@dataclass(frozen=True)
+class GrammarState:
+    """Where a program prefix stands in the grammar; shared by the checker and the decoder."""
+
+    phase: Phase = Phase.BETWEEN_SKETCHES
+    n_extrusions: int = 0
+    n_loops: int = 0  # loops of the current sketch
+    n_curves: int = 0  # curves of the current line/arc loop
+    has_arc: bool = False
+    first_end: Optional[Tuple[int, int]] = None  # e_1 of the current line/arc loop
+    last_end: Optional[Tuple[int, int]] = None  # e_k
+
+    def loop_closes(self) -> bool:
+        """The current loop may end here (see the module docstring on closure)."""
+        if self.phase is Phase.CIRCLE_LOOP:
+            return True
+        if self.phase is not Phase.CURVE_LOOP:
+            return False
+        minimum = MIN_CURVES_WITH_ARC if self.has_arc else MIN_CURVES_LINES_ONLY
+        return self.n_curves >= minimum and self.first_end != self.last_end
+
+    def command_rule(self, command: int) -> Optional[str]:
+        """None if ``command`` may come next, else the rule it would break."""
+        phase = self.phase
+        if phase is Phase.FINISHED:
+            return "rows_after_eos"
+        if phase is Phase.BETWEEN_SKETCHES:
+            if command == SOL_IDX:
+                return "too_many_extrusions" if self.n_extrusions >= MAX_N_EXT else None
+            if command == EOS_IDX:
+                return None if self.n_extrusions > 0 else "empty_program"
+            return "loop_without_sol"
+        if phase is Phase.LOOP_STARTED:
+            return None if command in (LINE_IDX, ARC_IDX, CIRCLE_IDX) else "empty_loop"
+        # CIRCLE_LOOP or CURVE_LOOP: the loop is open
+        if command == CIRCLE_IDX or (command in _CURVES and phase is Phase.CIRCLE_LOOP):
+            return "circle_not_alone"
+        if command in _CURVES:
+            return "too_many_curves" if self.n_curves >= MAX_CURVES_PER_LOOP else None
+        if command == EOS_IDX:
+            return "sketch_without_extrusion"
+        if not self.loop_closes():  # SOL or Ext end the loop
+            minimum = MIN_CURVES_WITH_ARC if self.has_arc else MIN_CURVES_LINES_ONLY
+            return "loop_too_short" if self.n_curves < minimum else "loop_not_closed"
+        if command == SOL_IDX and self.n_loops >= MAX_N_LOOPS:
+            return "too_many_loops"
+        return None
+
+    def advance(self, command: int, end_point: Tuple[int, int]) -> "GrammarState":
+        """The state after an allowed ``command``; ``end_point`` = its (x, y) (curves only)."""
+        if command == SOL_IDX:
+            n_loops = 1 if self.phase is Phase.BETWEEN_SKETCHES else self.n_loops + 1
+            return GrammarState(Phase.LOOP_STARTED, self.n_extrusions, n_loops)
+        if command == EXT_IDX:
+            return GrammarState(Phase.BETWEEN_SKETCHES, self.n_extrusions + 1)
+        if command == EOS_IDX:
+            return replace(self, phase=Phase.FINISHED)
+        if command == CIRCLE_IDX:
+            return replace(self, phase=Phase.CIRCLE_LOOP)
+        return replace(
+            self,
+            phase=Phase.CURVE_LOOP,
+            n_curves=self.n_curves + 1,
+            has_arc=self.has_arc or command == ARC_IDX,
+            first_end=self.first_end if self.n_curves else end_point,
+            last_end=end_point,
+        )
+
+    def rows_to_finish(self) -> float:
+        """The fewest rows (EOS included) that complete a valid program from here (inf: none).
+
+        Each count is reachable whatever the logits (a circle loop; an arc closes any loop of
+        >= 1 curve when its end avoids e_1 and e_k), which is what keeps the decoder from dead ends.
+        """
+        phase = self.phase
+        if phase is Phase.FINISHED:
+            return 0
+        if phase is Phase.BETWEEN_SKETCHES:
+            return 1 if self.n_extrusions else 4  # EOS | SOL Circle Ext EOS
+        if phase is Phase.LOOP_STARTED:
+            return 3  # Circle Ext EOS
+        if self.loop_closes():
+            return 2  # Ext EOS
+        return 3 if self.n_curves < MAX_CURVES_PER_LOOP else math.inf  # Arc Ext EOS
+
+
+def _as_array(x: Any) -> np.ndarray:
+    """numpy view of a numpy array or a (CPU/GPU, autograd) torch tensor, without importing torch."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu()
+        x = (x.float() if x.is_floating_point() else x).numpy()  # bf16 has no numpy dtype
+    return np.asarray(x)
+
+
+def _row_argument_violations(row: np.ndarray, index: int, first_extrusion: bool) -> List[Violation]:
+    """Argument rules of one row whose command is known to be valid."""
+    command = int(row[0])
+    args = row[1:]
+    name = ALL_COMMANDS[command]
+    found: List[Violation] = []
+    unused = np.flatnonzero(~_USED[command] & (args != PAD_VAL))
+    if unused.size:
+        names = ", ".join(ARG_NAMES[i] for i in unused)
+        found.append(Violation("unused_argument", index, f"{name} does not use {names} (must be -1)"))
+    out_of_range = np.flatnonzero(_USED[command] & ((args < ARG_LOW) | (args > ARG_HIGH)))
+    for i in out_of_range:
+        found.append(Violation("argument_range", index,
+                               f"{name} {ARG_NAMES[i]}={args[i]} outside {ARG_LOW[i]}..{ARG_HIGH[i]}"))
+    if command == EXT_IDX:
+        if first_extrusion and args[B] not in FIRST_EXTRUSION_OPERATIONS:
+            found.append(Violation("first_extrusion_not_additive", index,
+                                   f"b={args[B]}, expected one of {FIRST_EXTRUSION_OPERATIONS}"))
+        if _zero_extent(int(args[U]), int(args[E1]), int(args[E2])):
+            found.append(Violation("zero_extent", index, f"u={args[U]} with e1={args[E1]}, e2={args[E2]}"))
+    return found
+
+
+def _zero_extent(u: int, e1: int, e2: int) -> bool:
+    if u == TWO_SIDES:
+        return e1 == ZERO_EXTENT_CODE and e2 == ZERO_EXTENT_CODE
+    return e1 == ZERO_EXTENT_CODE
+
+
+def check_program(vec: Any) -> List[Violation]:
+    """Every grammar or limit rule an unpadded program (N, 17) breaks; empty means valid.
+
+    ``vec`` is DeepCAD's stored form: integer rows, the last one the only EOS, N <= 60. Rules
+    (``Violation.rule``): shape, dtype, too_long, unknown_command, loop_without_sol, empty_loop,
+    circle_not_alone, too_many_curves, loop_too_short, loop_not_closed, zero_length_curve,
+    too_many_loops, too_many_extrusions, sketch_without_extrusion, empty_program, rows_after_eos,
+    missing_eos, unused_argument, argument_range, first_extrusion_not_additive, zero_extent.
+    After the first structural violation the walk stops; argument rules are still checked on
+    every row with a known command.
+    """
+    vec = _as_array(vec)
+    if vec.ndim != 2 or vec.shape[1] != ROW_WIDTH or vec.shape[0] == 0:
+        return [Violation("shape", None, f"expected (N, {ROW_WIDTH}) with N >= 1, got {vec.shape}")]
+    if not np.issubdtype(vec.dtype, np.integer):
+        return [Violation("dtype", None, f"expected integer codes, got {vec.dtype}")]
+    found: List[Violation] = []
+    if len(vec) > MAX_TOTAL_LEN:
+        found.append(Violation("too_long", None, f"{len(vec)} rows, at most {MAX_TOTAL_LEN}"))
+    state: Optional[GrammarState] = GrammarState()
+    n_extrusions = 0
+    for index, row in enumerate(vec):
+        command = int(row[0])
+        if not 0 <= command < N_COMMANDS:
+            found.append(Violation("unknown_command", index, f"command {command} not in 0..{N_COMMANDS - 1}"))
+            state = None
+            continue
+        found += _row_argument_violations(row, index, first_extrusion=command == EXT_IDX and n_extrusions == 0)
+        n_extrusions += command == EXT_IDX
+        if state is None:
+            continue
+        rule = state.command_rule(command)
+        if rule is not None:
+            found.append(Violation(rule, index, f"{ALL_COMMANDS[command]} not allowed ({state.phase.value})"))
+            state = None
+            continue
+        end_point = (int(row[1 + X]), int(row[1 + Y]))
+        if command in _CURVES and state.n_curves and end_point == state.last_end:
+            found.append(Violation("zero_length_curve", index, f"ends where it starts, at {end_point}"))
+        state = state.advance(command, end_point)
+    if state is not None and state.phase is not Phase.FINISHED:
+        found.append(Violation("missing_eos", None, f"program ends {state.phase.value}"))
+    return found
+
+
+def truncate_at_eos(vec: Any) -> np.ndarray:
+    """Rows up to and including the first EOS (all rows if there is none)."""
+    vec = _as_array(vec)
+    eos = np.flatnonzero(vec[:, 0] == EOS_IDX)
+    return vec[: eos[0] + 1] if eos.size else vec
+
+
+def argmax_decode(command_logits: Any, args_logits: Any) -> np.ndarray:
+    """DeepCAD's plain decoding: (L, 6) and (L, 16, 256) logits -> (L, 17) int64 rows.
+
+    Arguments the predicted command does not use are -1 (``trainerAE.py``); nothing else is
+    enforced. Cut with :func:`truncate_at_eos` for an unpadded program.
+    """
+    commands = _as_array(command_logits).argmax(-1)  # (L,)
+    args = _as_array(args_logits).argmax(-1)  # (L, 16)
+    args = np.where(_USED[commands], args, PAD_VAL)
+    return np.concatenate([commands[:, None], args], axis=1).astype(np.int64)
+
+
+def _log_softmax(x: np.ndarray) -> np.ndarray:
+    x = x.astype(np.float64)
+    shifted = x - x.max(-1, keepdims=True)
+    return shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
+
+
+class _ArgumentTables:
+    """Per-position argument log-probabilities and best codes within the allowed ranges."""
+
+    def __init__(self, args_logits: np.ndarray) -> None:
+        self.logp = _log_softmax(args_logits)  # (L, 16, 256)
+        self.unconstrained = self.logp.max(-1)  # (L, 16)
+        codes = np.arange(ARGS_DIM)
+        allowed = (codes >= ARG_LOW[:, None]) & (codes <= ARG_HIGH[:, None])  # (16, 256)
+        ranged = np.where(allowed, self.logp, -np.inf)
+        self.best = ranged.argmax(-1)  # (L, 16)
+        # Three best end points per axis: the best (x, y) that avoids <= 2 forbidden points
+        # always uses codes among them.
+        self.top_xy = np.argsort(-self.logp[:, [X, Y]], axis=-1, kind="stable")[..., :3]  # (L, 2, 3)
+        nonzero = ranged.copy()
+        nonzero[:, [E1, E2], ZERO_EXTENT_CODE] = -np.inf
+        self.best_nonzero = nonzero.argmax(-1)  # (L, 16), used for e1 and e2
+
+    def end_point(self, j: int, forbidden: Sequence[Tuple[int, int]]) -> Tuple[int, int]:
+        xs, ys = self.top_xy[j]
+        candidates = [(int(x), int(y)) for x in xs for y in ys if (int(x), int(y)) not in forbidden]
+        return max(candidates, key=lambda p: self.logp[j, X, p[0]] + self.logp[j, Y, p[1]])
+
+    def extent(self, j: int) -> Tuple[int, int, int]:
+        """The most probable (u, e1, e2) with non-zero extent."""
+        best_e1, best_e2 = self.best[j, E1], self.best[j, E2]
+        options = []
+        for u in range(ARG_HIGH[U] + 1):
+            if u == TWO_SIDES and _zero_extent(u, best_e1, best_e2):
+                options += [(u, self.best_nonzero[j, E1], best_e2), (u, best_e1, self.best_nonzero[j, E2])]
+            elif u in (ONE_SIDE, SYMMETRIC) and best_e1 == ZERO_EXTENT_CODE:
+                options.append((u, self.best_nonzero[j, E1], best_e2))
+            else:
+                options.append((u, best_e1, best_e2))
+        lp = self.logp[j]
+        return max(options, key=lambda o: lp[U, o[0]] + lp[E1, o[1]] + lp[E2, o[2]])
+
+    def row(self, j: int, command: int, state: GrammarState, forbidden: Sequence[Tuple[int, int]]
+            ) -> Tuple[np.ndarray, float]:
+        """The best row for ``command`` at position j given ``state``, and its argument regret."""
+        used = _USED[command]
+        args = np.where(used, self.best[j], PAD_VAL)
+        if command in _CURVES:
+            args[X], args[Y] = self.end_point(j, forbidden)
+        elif command == EXT_IDX:
+            if state.n_extrusions == 0:
+                first_ops = list(FIRST_EXTRUSION_OPERATIONS)
+                args[B] = first_ops[int(self.logp[j, B, first_ops].argmax())]
+            args[U], args[E1], args[E2] = self.extent(j)
+        chosen = self.logp[j, np.flatnonzero(used), args[used]].sum()
+        regret = chosen - self.unconstrained[j, used].sum()
+        return np.concatenate([[command], args]).astype(np.int64), float(regret)
+
+
+@dataclass(frozen=True)
+class _Beam:
+    state: GrammarState
+    score: float  # total regret so far (<= 0)
+    rows: Tuple[np.ndarray, ...]
+
+
+def _expand(beam: _Beam, j: int, budget: int, command_regret: np.ndarray, tables: _ArgumentTables
+            ) -> List[_Beam]:
+    """Every allowed continuation of ``beam`` at position j that can still finish in ``budget`` rows."""
+    state = beam.state
+    out = []
+    for command in np.argsort(-command_regret[j], kind="stable"):  # most probable first
+        command = int(command)
+        if state.command_rule(command) is not None:
+            continue
+        forbidden: List[Tuple[int, int]] = [state.last_end] if command in _CURVES and state.n_curves else []
+        for attempt in range(2):
+            row, arg_regret = tables.row(j, command, state, forbidden)
+            following = state.advance(command, (int(row[1 + X]), int(row[1 + Y])))
+            if j + 1 + following.rows_to_finish() <= budget:
+                out.append(_Beam(following, beam.score + command_regret[j, command] + arg_regret, beam.rows + (row,)))
+                break
+            # A curve that ends on e_1 leaves the loop unclosed; retry once with e_1 forbidden too.
+            if command not in _CURVES or attempt or not state.n_curves:
+                break
+            forbidden = forbidden + [following.first_end]
+    return out
+
+
+def constrained_decode(command_logits: Any, args_logits: Any, beam_size: int = 8) -> np.ndarray:
+    """(L, 6) command and (L, 16, 256) argument logits -> a valid unpadded program (N, 17) int64.
+
+    N <= min(L, MAX_TOTAL_LEN), the last row is the only EOS, and :func:`check_program` finds
+    nothing. ``beam_size=1`` is greedy. Accepts numpy arrays or torch tensors (one sample; loop
+    over a batch).
+    """
+    cmd = _as_array(command_logits)
+    args = _as_array(args_logits)
+    if cmd.ndim != 2 or cmd.shape[1] != N_COMMANDS:
+        raise ValueError(f"command logits must be (L, {N_COMMANDS}), got {cmd.shape}")
+    if args.shape != (cmd.shape[0], N_ARGS, ARGS_DIM):
+        raise ValueError(f"argument logits must be ({cmd.shape[0]}, {N_ARGS}, {ARGS_DIM}), got {args.shape}")
+    if beam_size < 1:
+        raise ValueError(f"beam_size must be >= 1, got {beam_size}")
+    budget = min(cmd.shape[0], MAX_TOTAL_LEN)
+    if budget < GrammarState().rows_to_finish():
+        raise ValueError(f"{budget} positions cannot hold a program (at least {GrammarState().rows_to_finish()})")
+    if not (np.isfinite(cmd).all() and np.isfinite(args).all()):
+        raise ValueError("logits contain NaN or inf")
+    command_lp = _log_softmax(cmd)
+    command_regret = command_lp - command_lp.max(-1, keepdims=True)  # (L, 6), <= 0
+    tables = _ArgumentTables(args)
+    beams = [_Beam(GrammarState(), 0.0, ())]
+    for j in range(budget):
+        candidates: List[_Beam] = []
+        for beam in beams:
+            if beam.state.phase is Phase.FINISHED:
+                candidates.append(beam)
+            else:
+                candidates += _expand(beam, j, budget, command_regret, tables)
+        # sorted() is stable: on equal scores the earlier (more probable command) candidate wins.
+        beams = sorted(candidates, key=lambda b: -b.score)[:beam_size]
+        if all(b.state.phase is Phase.FINISHED for b in beams):
+            break
+    best = beams[0]
+    if best.state.phase is not Phase.FINISHED:  # rows_to_finish makes this unreachable
+        raise RuntimeError("constrained decoding ran out of rows; the grammar automaton is inconsistent")
+    return np.stack(best.rows)
