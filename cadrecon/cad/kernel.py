@@ -29,8 +29,9 @@ from typing import Callable, List, Optional, TypeVar
 import numpy as np
 from OCP.BRep import BRep_Tool
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse
-from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace, BRepBuilderAPI_MakeWire
-from OCP.BRepCheck import BRepCheck_Analyzer
+from OCP.BRepBuilderAPI import (BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace, BRepBuilderAPI_MakeWire,
+                                BRepBuilderAPI_WireDone)
+from OCP.BRepCheck import BRepCheck_Analyzer, BRepCheck_NoError
 from OCP.BRepGProp import BRepGProp
 from OCP.BRepPrimAPI import BRepPrimAPI_MakePrism
 from OCP.GC import GC_MakeArcOfCircle
@@ -131,11 +132,23 @@ def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> Optional[TopoDS_Edg
 
 
 def _wire(loop: List[CurveGeom], plane: PlaneGeom, where: str) -> TopoDS_Wire:
+    """The loop's edges chained in order by ``BRepBuilderAPI_MakeWire``.
+
+    Like DeepCAD, an edge that does not connect does not stop the loop (MakeWire leaves it out
+    and a later edge may connect again); only a wire that is not done at the end fails, and its
+    error then names the first curve that did not connect.
+    """
     builder = BRepBuilderAPI_MakeWire()
+    first_failure = ""
     for k, curve in enumerate(loop):
         edge = _edge(curve, plane, f"{where}, curve {k}")
-        if edge is not None:
-            occt_call(f"{where}, curve {k}: joining the wire", lambda: builder.Add(edge))
+        if edge is None:
+            continue
+        occt_call(f"{where}, curve {k}: joining the wire", lambda: builder.Add(edge))
+        if not first_failure and builder.Error() != BRepBuilderAPI_WireDone:
+            first_failure = f", curve {k}: {builder.Error().name.removeprefix('BRepBuilderAPI_')}"
+    if not builder.IsDone():
+        raise KernelError(f"{where}{first_failure or ': no edges'}: wire not done")
     return occt_call(f"{where}: wire", builder.Wire)
 
 
@@ -154,15 +167,41 @@ def _check_finite(extrude: ExtrudeGeom, where: str) -> None:
         raise KernelError(f"{where}: non-finite coordinate or extent")
 
 
-def _profile_face(extrude: ExtrudeGeom, where: str, strict: bool) -> tuple[TopoDS_Face, List[int]]:
-    """The profile face and the indices of its loops whose wire is open."""
+def _face_statuses(face: TopoDS_Face) -> List[str]:
+    """BRepCheck's complaints about a profile face (none when valid), e.g.
+    InvalidImbricationOfWires (a hole outside the outer loop), IntersectingWires (loops that
+    cross), UnorientableShape (a self-intersecting loop), BadOrientationOfSubshape (a hole wound
+    the same way as the outer loop, so that reversing it makes it material)."""
+    analyzer = BRepCheck_Analyzer(face)
+    if analyzer.IsValid():
+        return []
+    result = analyzer.Result(face)
+    statuses = [] if result is None else [s.name for s in result.Status() if s != BRepCheck_NoError]
+    return [s.removeprefix("BRepCheck_") for s in statuses] or ["invalid sub-shape"]
+
+
+@dataclass
+class _Extrusion:
+    solid: TopoDS_Shape  # before the boolean with the body
+    open_loops: List[int]
+    face_statuses: List[str]
+
+    def problems(self, where: str) -> List[str]:
+        problems = [f"{where}: open wire in loop(s) {self.open_loops}"] if self.open_loops else []
+        if self.face_statuses:
+            problems.append(f"{where}: invalid profile face ({', '.join(self.face_statuses)})")
+        return problems
+
+
+def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
+    """One sketch-extrude as DeepCAD's ``create_by_extrude`` builds it."""
+    _check_finite(extrude, where)
+    if extrude.extent_type not in (C.ONE_SIDE, C.SYMMETRIC, C.TWO_SIDES):
+        raise KernelError(f"{where}: unknown extent type {extrude.extent_type}")
     if not extrude.loops:
         raise KernelError(f"{where}: profile has no loops")
     plane = extrude.plane
     wires = [_wire(loop, plane, f"{where}, loop {j}") for j, loop in enumerate(extrude.loops)]
-    open_loops = [j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)]
-    if strict and open_loops:
-        raise InvalidSolidError(f"{where}: open wire in loop(s) {open_loops}")
 
     def make_face() -> TopoDS_Face:
         frame = gp_Pln(gp_Ax3(_point(plane, np.zeros(2)), _direction(plane.normal), _direction(plane.x_axis)))
@@ -171,18 +210,10 @@ def _profile_face(extrude: ExtrudeGeom, where: str, strict: bool) -> tuple[TopoD
             builder.Add(TopoDS.Wire_s(hole.Reversed()))
         return builder.Face()
 
-    return occt_call(f"{where}: face", make_face), open_loops
-
-
-def _extrusion(extrude: ExtrudeGeom, where: str, strict: bool) -> tuple[TopoDS_Shape, List[int]]:
-    """The solid of one sketch-extrude (before its boolean with the body) and its open loops."""
-    _check_finite(extrude, where)
-    if extrude.extent_type not in (C.ONE_SIDE, C.SYMMETRIC, C.TWO_SIDES):
-        raise KernelError(f"{where}: unknown extent type {extrude.extent_type}")
-    face, open_loops = _profile_face(extrude, where, strict)
+    face = occt_call(f"{where}: face", make_face)
 
     def make_prisms() -> TopoDS_Shape:
-        normal = gp_Vec(_direction(extrude.plane.normal))
+        normal = gp_Vec(_direction(plane.normal))
         forward = normal.Multiplied(float(extrude.extent_one))
         body = BRepPrimAPI_MakePrism(face, forward).Shape()
         if extrude.extent_type == C.SYMMETRIC:
@@ -192,7 +223,9 @@ def _extrusion(extrude: ExtrudeGeom, where: str, strict: bool) -> tuple[TopoDS_S
             body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, backward).Shape()).Shape()
         return body
 
-    return occt_call(f"{where}: extrude", make_prisms), open_loops
+    return _Extrusion(solid=occt_call(f"{where}: extrude", make_prisms),
+                      open_loops=[j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)],
+                      face_statuses=_face_statuses(face))
 
 
 _BOOLEANS = {
@@ -232,27 +265,27 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
     """
     if not program:
         raise KernelError("program has no extrusions")
-    open_wires: List[str] = []
+    problems: List[str] = []
+    wires_closed = True
     body: Optional[TopoDS_Shape] = None
     for i, extrude in enumerate(program):
         where = f"extrusion {i}"
         if extrude.operation not in _BOOLEANS:
             raise KernelError(f"{where}: unknown operation {extrude.operation}")
-        solid, open_loops = _extrusion(extrude, where, strict)
-        open_wires += [f"{where} loop {j}" for j in open_loops]
+        extrusion = _extrusion(extrude, where)
+        wires_closed &= not extrusion.open_loops
+        problems += extrusion.problems(where)
+        if strict and problems:
+            raise InvalidSolidError(problems[0])
         if body is None:
-            body = solid
+            body = extrusion.solid
         else:
-            boolean = _BOOLEANS[extrude.operation]
-            tool, base = solid, body
+            boolean, base, tool = _BOOLEANS[extrude.operation], body, extrusion.solid
             body = occt_call(f"{where}: {C.EXTRUDE_OPERATIONS[extrude.operation]} boolean",
-                         lambda: boolean(base, tool).Shape())
+                             lambda: boolean(base, tool).Shape())
     assert body is not None
     n_solids = count_solids(body)
     valid = is_valid(body)
-    problems = []
-    if open_wires:
-        problems.append("open wire: " + ", ".join(open_wires))
     if not valid:
         problems.append("BRepCheck reports the shape invalid")
     if n_solids != 1:
@@ -260,4 +293,4 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
     reason = "; ".join(problems) or None
     if strict and reason is not None:
         raise InvalidSolidError(reason)
-    return BuildResult(shape=body, n_solids=n_solids, valid=valid, wires_closed=not open_wires, reason=reason)
+    return BuildResult(shape=body, n_solids=n_solids, valid=valid, wires_closed=wires_closed, reason=reason)

@@ -12,9 +12,9 @@ Two tessellations matter:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import trimesh
@@ -32,7 +32,8 @@ from OCP.TopExp import TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 
-from cadrecon.cad.kernel import EmptyShapeError, KernelError, occt_call
+from cadrecon.cad.geometry import ProgramGeom
+from cadrecon.cad.kernel import EmptyShapeError, InvalidSolidError, KernelError, build_solid, occt_call
 
 # OCCT's STEP translator prints transfer statistics on stdout; keep failures only (as cadquery does).
 for _printer in Message.DefaultMessenger_s().Printers():
@@ -169,3 +170,60 @@ def export_shape(shape: TopoDS_Shape, path: Union[str, Path], file_format: str |
         raise KernelError(f"unknown export format {key!r} for {path}; known: {', '.join(WRITERS)}")
     WRITERS[key](shape, path)
     return path
+
+
+@dataclass
+class BuildSummary:
+    """What :class:`BuildJob` returns for one program (small and picklable, no OCCT objects)."""
+
+    name: str
+    n_solids: int
+    valid: bool
+    wires_closed: bool
+    reason: Optional[str]  # None when the shape is one valid solid with closed wires
+    points: Optional[np.ndarray] = None  # (n_points, 3) float64 protocol samples
+    files: List[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class BuildJob:
+    """The per-program work of a build run, picklable for :class:`cadrecon.cad.pool.WorkerPool`.
+
+    Called with ``(name, payload)``: ``convert(payload)`` (a module-level function, e.g. vector ->
+    geometry, so that conversion errors are isolated per program too) or the payload itself is
+    the :data:`ProgramGeom`. The program is built, checked, sampled with ``n_points`` protocol
+    points (0: none) and exported to ``out_dir/<name>.<format>`` for each of ``formats``.
+
+    ``require_valid`` rejects (InvalidSolidError) anything but one valid solid with closed wires,
+    as data generation needs. Without it an invalid shape is still sampled and exported, as
+    DeepCAD's evaluation samples whatever ``create_CAD`` returns.
+    """
+
+    n_points: int = 2000
+    seed: int = 0
+    formats: Tuple[str, ...] = ()
+    out_dir: Optional[str] = None
+    require_valid: bool = True
+    convert: Optional[Callable[[Any], ProgramGeom]] = None
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.formats if f not in WRITERS]
+        if unknown:
+            raise ValueError(f"unknown export format(s) {unknown}; known: {', '.join(WRITERS)}")
+        if self.formats and self.out_dir is None:
+            raise ValueError("exporting needs an out_dir")
+
+    def __call__(self, task: Tuple[str, Any]) -> BuildSummary:
+        name, payload = task
+        program = self.convert(payload) if self.convert is not None else payload
+        built = build_solid(program)
+        if self.require_valid and not built.ok:
+            raise InvalidSolidError(str(built.reason))
+        summary = BuildSummary(name=name, n_solids=built.n_solids, valid=built.valid,
+                               wires_closed=built.wires_closed, reason=built.reason)
+        if self.n_points:
+            summary.points = sample_surface(built.shape, self.n_points, self.seed)
+        for file_format in self.formats:
+            path = Path(str(self.out_dir)) / f"{name}.{file_format}"
+            summary.files.append(str(export_shape(built.shape, path, file_format)))
+        return summary
