@@ -49,15 +49,18 @@ class ChamferDistance(Metric):
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
         self.add_state("distances", default=[], dist_reduce_fx="cat")
+        # torchmetrics gives a rank without updates an empty tensor of the metric's dtype for the
+        # all-gather; every appended tensor has that dtype too, so the ranks' buffers always match.
+        self.set_dtype(torch.float64)
 
     def update(self, distances: Tensor) -> None:
         distances = torch.as_tensor(distances, dtype=torch.float64).reshape(-1)
         if not bool(torch.isfinite(distances).all()) or bool((distances < 0).any()):
             raise ValueError(f"Chamfer distances must be finite and >= 0, got {distances.tolist()}")
-        self.distances.append(distances.to(self.device))
+        self.distances.append(distances.to(device=self.device, dtype=self.dtype))
 
     def compute(self) -> Dict[str, Tensor]:
-        values = dim_zero_cat(self.distances) if len(self.distances) else torch.zeros(0, dtype=torch.float64)
+        values = dim_zero_cat(self.distances) if len(self.distances) else torch.zeros(0, dtype=self.dtype)
         values = values.to(torch.float64)
         return {"mean": values.mean(), "trimmed_mean": trimmed_mean(values), "median": median(values)}
 

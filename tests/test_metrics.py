@@ -1,0 +1,302 @@
+"""Metrics against DeepCAD's own numbers, hand-made edge cases, and a 2-process DDP run."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import socket
+import time
+import warnings
+from datetime import timedelta
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from cadrecon.cad.constants import ALL_COMMANDS, ARC_IDX, ARG_NAMES, CMD_ARGS_MASK, EOS_VEC, EXT_IDX, LINE_IDX, SOL_VEC
+from cadrecon.metrics.accuracy import (
+    CommandAccuracy,
+    CommandBreakdown,
+    ParameterAccuracy,
+    PrimitiveAccuracy,
+    pad_programs,
+)
+from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, median, trimmed_mean
+
+VARIANTS = ("exact", "shift2", "noisy")
+
+
+def read_result_pairs(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    outs, gts = [], []
+    for path in sorted(folder.glob("*_vec.h5")):
+        with h5py.File(path, "r") as fp:
+            outs.append(fp["out_vec"][:])
+            gts.append(fp["gt_vec"][:])
+    return outs, gts
+
+
+def parse_acc_stat(path: Path) -> dict[str, np.ndarray | float]:
+    """The numbers DeepCAD's evaluate_ae_acc.py prints (numpy arrays may wrap over lines)."""
+    text = path.read_text()
+    values: dict[str, np.ndarray | float] = {
+        "acc_cmd": float(re.search(r"\(ACC_cmd\): (\S+)", text).group(1)),
+        "acc_param": float(re.search(r"\(ACC_param\): (\S+)", text).group(1)),
+    }
+    for key, label in (("command_count", "each command count"), ("command_acc", "each command acc")):
+        values[key] = np.array(re.search(label + r": \[([^\]]*)\]", text).group(1).split(), dtype=float)
+    for name in ALL_COMMANDS:
+        values[f"{name}_args"] = np.array(
+            re.search(name + r" param acc: \[([^\]]*)\]", text).group(1).split(), dtype=float)
+    return values
+
+
+def row(cmd: int, **args: int) -> np.ndarray:
+    vec = np.full(17, -1, dtype=np.int64)
+    vec[0] = cmd
+    for name, value in args.items():
+        vec[1 + ARG_NAMES.index(name)] = value
+    return vec
+
+
+EXT_ARGS = dict(theta=128, phi=128, gamma=128, px=128, py=128, pz=128, s=96, e1=140, e2=128, b=0, u=0)
+
+
+def one_pair(pred_rows, gt_rows):
+    return pad_programs([np.stack(pred_rows)]), pad_programs([np.stack(gt_rows)])
+
+
+# --- DeepCAD's own numbers -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_accuracy_equals_deepcad_acc_stat(deepcad_fixtures: Path, variant: str) -> None:
+    outs, gts = read_result_pairs(deepcad_fixtures / "eval" / variant)
+    expected = parse_acc_stat(deepcad_fixtures / "eval" / f"{variant}_acc_stat.txt")
+    cmd, param, breakdown = CommandAccuracy(), ParameterAccuracy(), CommandBreakdown()
+    for out, gt in zip(outs, gts):  # one shape per update, as the per-file loop of DeepCAD
+        for metric in (cmd, param, breakdown):
+            metric.update(pad_programs([out]), pad_programs([gt]))
+    assert abs(cmd.compute().item() - expected["acc_cmd"]) < 1e-9
+    assert abs(param.compute().item() - expected["acc_param"]) < 1e-9
+
+    # The pooled tables; DeepCAD divides by count + 1e-6 and prints 0 for commands without rows.
+    tables = breakdown.compute()
+    np.testing.assert_array_equal(breakdown.cmd_count.numpy(), expected["command_count"])
+    seen = expected["command_count"] > 0
+    np.testing.assert_allclose(tables["command"].numpy()[seen], expected["command_acc"][seen], atol=1e-6)
+    assert np.isnan(tables["command"].numpy()[~seen]).all()
+    for c, name in enumerate(ALL_COMMANDS):
+        used = CMD_ARGS_MASK[c].astype(bool)
+        np.testing.assert_allclose(np.nan_to_num(tables["argument"][c].numpy()[used], nan=0.0),
+                                   expected[f"{name}_args"], atol=1e-6)
+
+
+def test_batched_update_equals_per_shape_updates(deepcad_fixtures: Path) -> None:
+    outs, gts = read_result_pairs(deepcad_fixtures / "eval" / "noisy")
+    batched, single = ParameterAccuracy(), ParameterAccuracy()
+    batched.update(pad_programs(outs, length=60), pad_programs(gts, length=60))
+    for out, gt in zip(outs, gts):
+        single.update(pad_programs([out]), pad_programs([gt]))
+    assert batched.compute().item() == pytest.approx(single.compute().item(), abs=1e-12)
+
+
+# --- the protocol's rules, case by case --------------------------------------------------------
+
+
+def test_tolerance_and_exact_arguments() -> None:
+    gt = [SOL_VEC, row(ARC_IDX, x=100, y=100, alpha=64, f=1), row(EXT_IDX, **EXT_ARGS), EOS_VEC]
+    # x off by 2 (within), y off by 3 (outside), alpha off by 2 (within), f off by 1 (exact: wrong)
+    arc = row(ARC_IDX, x=102, y=103, alpha=66, f=0)
+    ext = row(EXT_IDX, **{**EXT_ARGS, "e1": 142, "b": 1})  # e1 within tolerance, b exact: wrong
+    preds, target = one_pair([SOL_VEC, arc, ext], gt)
+    param = ParameterAccuracy()
+    param.update(preds, target)
+    assert param.compute().item() == pytest.approx((2 + 10) / (4 + 11))
+    prim = PrimitiveAccuracy()
+    prim.update(preds, target)
+    got = {k: v.item() for k, v in prim.compute().items()}
+    assert got["Arc"] == 0.0 and got["Ext-Plane"] == 1.0 and got["Ext-Trans"] == 1.0 and got["Ext-Extent"] == 0.0
+    assert math.isnan(got["Line"]) and math.isnan(got["Circle"])
+    strict = PrimitiveAccuracy(tolerance=1)
+    strict.update(one_pair([SOL_VEC, row(ARC_IDX, x=101, y=100, alpha=64, f=1), row(EXT_IDX, **EXT_ARGS)], gt)[0],
+                  target)
+    assert strict.compute()["Arc"].item() == 0.0 and strict.compute()["Ext-Plane"].item() == 1.0
+
+
+def test_rows_are_cut_at_the_gt_eos_and_short_predictions_miss() -> None:
+    line = row(LINE_IDX, x=10, y=10)
+    gt = [SOL_VEC, line, row(EXT_IDX, **EXT_ARGS), EOS_VEC, EOS_VEC]
+    cmd = CommandAccuracy()
+    # Right up to the GT length; garbage past it is ignored.
+    cmd.update(*one_pair([SOL_VEC, line, row(EXT_IDX, **EXT_ARGS), line, line], gt))
+    assert cmd.compute().item() == 1.0
+    cmd.reset()
+    # An early EOS is a wrong command at its row; the rows after it are still compared.
+    cmd.update(*one_pair([SOL_VEC, EOS_VEC, row(EXT_IDX, **EXT_ARGS)], gt))
+    assert cmd.compute().item() == pytest.approx(2 / 3)
+    cmd.reset()
+    cmd.update(pad_programs([np.stack([SOL_VEC])]), pad_programs([np.stack(gt)]))  # one row predicted
+    assert cmd.compute().item() == pytest.approx(1 / 3)
+
+
+def test_macro_average_over_shapes_not_rows() -> None:
+    line = row(LINE_IDX, x=10, y=10)
+    long_gt = np.stack([SOL_VEC] + [line] * 8 + [row(EXT_IDX, **EXT_ARGS)])
+    short_gt = np.stack([SOL_VEC, line, row(EXT_IDX, **EXT_ARGS)])
+    long_pred = long_gt.copy()
+    short_pred = short_gt.copy()
+    short_pred[1, 0] = ARC_IDX  # one wrong command of three
+    cmd = CommandAccuracy()
+    cmd.update(pad_programs([long_pred, short_pred]), pad_programs([long_gt, short_gt]))
+    assert cmd.compute().item() == pytest.approx((1.0 + 2 / 3) / 2)
+
+
+def test_shape_without_eligible_rows_is_nan_like_deepcad() -> None:
+    gt = np.stack([SOL_VEC, row(LINE_IDX, x=10, y=10), row(EXT_IDX, **EXT_ARGS)])
+    all_wrong = gt.copy()
+    all_wrong[1:, 0] = ARC_IDX
+    right = gt.copy()
+    for policy, expected in (("propagate", math.nan), ("omit", 1.0)):
+        param = ParameterAccuracy(nan_policy=policy)
+        param.update(pad_programs([all_wrong, right]), pad_programs([gt, gt]))
+        value = param.compute().item()
+        assert (math.isnan(value) and math.isnan(expected)) or value == expected
+        assert param.n_undefined.item() == 1
+    with pytest.raises(ValueError, match="nan_policy"):
+        ParameterAccuracy(nan_policy="ignore")
+
+
+def test_bad_programs_raise_clear_errors() -> None:
+    good = pad_programs([np.stack([SOL_VEC, row(EXT_IDX, **EXT_ARGS)])])
+    with pytest.raises(ValueError, match="shape"):
+        CommandAccuracy().update(good[:, :, :16], good)
+    with pytest.raises(ValueError, match="empty"):
+        CommandAccuracy().update(good, pad_programs([np.stack([EOS_VEC])]))
+    bad = good.clone()
+    bad[0, 0, 0] = 9
+    with pytest.raises(ValueError, match="command 9"):
+        CommandAccuracy().update(good, bad)
+    with pytest.raises(TypeError, match="integer"):
+        CommandAccuracy().update(good.float(), good)
+
+
+# --- Chamfer summary and invalid rate ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 5, 9, 10, 11, 20, 29, 30, 101])
+def test_chamfer_summary_matches_deepcad_formulas(n: int) -> None:
+    values = np.random.default_rng(n).gamma(2.0, 1e-3, size=n)
+    metric = ChamferDistance()
+    metric.update(torch.from_numpy(values[: n // 2]))
+    metric.update(torch.from_numpy(values[n // 2:]))
+    got = metric.compute()
+    ordered = sorted(values.tolist())
+    with warnings.catch_warnings():  # numpy warns on the empty slice DeepCAD takes for n < 10
+        warnings.simplefilter("ignore")
+        trimmed = np.mean(ordered[int(n * 0.1):-int(n * 0.1)])  # DeepCAD's exact expression
+    assert got["mean"].item() == pytest.approx(np.mean(values), rel=1e-12)
+    assert got["median"].item() == pytest.approx(np.median(values), rel=1e-12)
+    if math.isnan(trimmed):
+        assert n < 10 and math.isnan(got["trimmed_mean"].item())
+    else:
+        assert got["trimmed_mean"].item() == pytest.approx(trimmed, rel=1e-12)
+
+
+def test_chamfer_rejects_invalid_distances_and_invalid_rate_counts() -> None:
+    with pytest.raises(ValueError, match="finite"):
+        ChamferDistance().update(torch.tensor([1e-3, float("nan")]))
+    assert math.isnan(ChamferDistance().compute()["median"].item())
+    rate = InvalidRate()
+    rate.update(torch.tensor([True, False, False]))
+    rate.update(torch.tensor([False]))
+    assert rate.compute().item() == 0.25
+    assert trimmed_mean(torch.arange(10.0)).item() == pytest.approx(4.5)
+    assert median(torch.tensor([3.0, 1.0, 2.0, 10.0])).item() == 2.5
+
+
+# --- DDP: the same numbers from 2 processes as from one -----------------------------------------
+
+
+def _metric_set():
+    return {
+        "cmd": CommandAccuracy(),
+        "param": ParameterAccuracy(nan_policy="omit"),
+        "breakdown": CommandBreakdown(),
+        "primitive": PrimitiveAccuracy(),
+        "cd": ChamferDistance(),
+        "invalid": InvalidRate(),
+    }
+
+
+def _feed(metrics, outs, gts, distances, invalid) -> None:
+    for out, gt in zip(outs, gts):
+        for name in ("cmd", "param", "breakdown", "primitive"):
+            metrics[name].update(pad_programs([out]), pad_programs([gt]))
+    if len(distances):
+        metrics["cd"].update(torch.as_tensor(distances))
+    metrics["invalid"].update(torch.as_tensor(invalid, dtype=torch.bool))
+
+
+def _results(metrics) -> dict[str, np.ndarray]:
+    flat: dict[str, np.ndarray] = {}
+    for name, metric in metrics.items():
+        value = metric.compute()
+        items = value.items() if isinstance(value, dict) else [("", value)]
+        for key, tensor in items:
+            flat[f"{name}/{key}"] = tensor.detach().cpu().double().numpy()
+    return flat
+
+
+def _ddp_worker(rank: int, world: int, port: int, parts, out_dir: str) -> None:
+    torch.set_num_threads(1)
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world, timeout=timedelta(seconds=120))
+    try:
+        metrics = _metric_set()
+        _feed(metrics, *parts[rank])
+        results = _results(metrics)  # compute() syncs every state across the ranks
+        if rank == 0:
+            np.savez(Path(out_dir) / "ddp.npz", **results)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.ddp
+@pytest.mark.parametrize("split", [4, 1], ids=["halves", "uneven"])
+def test_ddp_two_processes_equal_one(deepcad_fixtures: Path, tmp_path: Path, split: int) -> None:
+    outs, gts = read_result_pairs(deepcad_fixtures / "eval" / "noisy")
+    rng = np.random.default_rng(0)
+    distances = rng.gamma(2.0, 1e-3, size=23)
+    invalid = rng.random(30) < 0.2
+    cd_split = 12 if split == 4 else 0  # uneven: rank 0 has no valid shape at all
+    parts = [
+        (outs[:split], gts[:split], distances[:cd_split], invalid[:split * 4]),
+        (outs[split:], gts[split:], distances[cd_split:], invalid[split * 4:]),
+    ]
+    single = _metric_set()
+    _feed(single, outs, gts, distances, invalid)
+    expected = _results(single)
+
+    import torch.multiprocessing as mp
+
+    context = mp.start_processes(_ddp_worker, args=(2, _free_port(), parts, str(tmp_path)), nprocs=2,
+                                 join=False, start_method="spawn")
+    deadline = time.monotonic() + 240  # a hang guard; a normal run takes seconds
+    while not context.join(timeout=1):
+        if time.monotonic() > deadline:
+            for process in context.processes:
+                process.kill()
+            pytest.fail("2-process DDP run did not finish within 240 s")
+    got = dict(np.load(tmp_path / "ddp.npz"))
+    assert sorted(got) == sorted(expected)
+    for key, value in expected.items():
+        np.testing.assert_allclose(got[key], value, rtol=1e-12, atol=0, equal_nan=True, err_msg=key)
