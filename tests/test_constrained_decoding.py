@@ -199,6 +199,20 @@ def test_beam_search_finds_a_cheaper_repair_than_greedy() -> None:
     assert not np.array_equal(greedy, target)
 
 
+def test_beam_search_moves_an_end_point_off_the_loop_start() -> None:
+    # Row 3 would end on e_1 = (200, 128): no closure. The beam moves its x to the runner-up
+    # instead of adding a curve where the net wants Ext.
+    target = program(SOL, row(LINE_IDX, x=200, y=128), row(LINE_IDX, x=160, y=200), row(LINE_IDX, x=128, y=128),
+                     ext(), EOS)
+    cmd, args = logits_with_argmax(target, seed=4)
+    x = ARG_NAMES.index("x")
+    args[3, x, 200] = args[3, x].max() + 0.5
+    assert "loop_not_closed" in rule_names(truncate_at_eos(argmax_decode(cmd, args)))
+    assert np.array_equal(constrained_decode(cmd, args, beam_size=2), target)
+    greedy = constrained_decode(cmd, args, beam_size=1)
+    assert check_program(greedy) == [] and len(greedy) > len(target)
+
+
 def test_argument_rules_take_the_next_best_code() -> None:
     triangle = [row(LINE_IDX, x=200, y=128), row(LINE_IDX, x=160, y=200), row(LINE_IDX, x=128, y=200)]
     target = program(SOL, *triangle, ext(e1=140, b=0, u=0), EOS)

@@ -205,7 +205,7 @@ class GrammarState:
             return 3  # Circle Ext EOS
         if self.loop_closes():
             return 2  # Ext EOS
-        return 3 if self.n_curves < MAX_CURVES_PER_LOOP else math.inf  # Arc Ext EOS
+        return 3 if self.n_curves < MAX_CURVES_PER_LOOP else math.inf  # Arc (avoiding e_1, e_k) Ext EOS
 
 
 def _as_array(x: Any) -> np.ndarray:
@@ -281,7 +281,7 @@ def check_program(vec: Any) -> List[Violation]:
             found.append(Violation(rule, index, f"{ALL_COMMANDS[command]} not allowed ({state.phase.value})"))
             state = None
             continue
-        end_point = (int(row[1 + X]), int(row[1 + Y]))
+        end_point = _end_point(row)
         if command in _CURVES and state.n_curves and end_point == state.last_end:
             found.append(Violation("zero_length_curve", index, f"ends where it starts, at {end_point}"))
         state = state.advance(command, end_point)
@@ -375,6 +375,10 @@ class _Beam:
     rows: Tuple[np.ndarray, ...]
 
 
+def _end_point(row: np.ndarray) -> Tuple[int, int]:
+    return int(row[1 + X]), int(row[1 + Y])
+
+
 def _expand(beam: _Beam, j: int, budget: int, command_regret: np.ndarray, tables: _ArgumentTables
             ) -> List[_Beam]:
     """Every allowed continuation of ``beam`` at position j that can still finish in ``budget`` rows."""
@@ -384,17 +388,16 @@ def _expand(beam: _Beam, j: int, budget: int, command_regret: np.ndarray, tables
         command = int(command)
         if state.command_rule(command) is not None:
             continue
-        forbidden: List[Tuple[int, int]] = [state.last_end] if command in _CURVES and state.n_curves else []
-        for attempt in range(2):
-            row, arg_regret = tables.row(j, command, state, forbidden)
-            following = state.advance(command, (int(row[1 + X]), int(row[1 + Y])))
+        continues_loop = command in _CURVES and state.n_curves > 0
+        forbidden = [state.last_end] if continues_loop else []
+        options = [tables.row(j, command, state, forbidden)]
+        if continues_loop and _end_point(options[0][0]) == state.first_end:
+            # Ending on e_1 keeps the loop from closing here: also offer the best end elsewhere.
+            options.append(tables.row(j, command, state, forbidden + [state.first_end]))
+        for row, arg_regret in options:
+            following = state.advance(command, _end_point(row))
             if j + 1 + following.rows_to_finish() <= budget:
                 out.append(_Beam(following, beam.score + command_regret[j, command] + arg_regret, beam.rows + (row,)))
-                break
-            # A curve that ends on e_1 leaves the loop unclosed; retry once with e_1 forbidden too.
-            if command not in _CURVES or attempt or not state.n_curves:
-                break
-            forbidden = forbidden + [following.first_end]
     return out
 
 

@@ -1,0 +1,138 @@
+"""Camera condition encoder and decoder (paper §III-C, "Camera Condition Encoding/Decoding").
+
+Both sides speak one 9-d pose encoding, :func:`camera_pose_encoding`:
+
+* **camera-to-world.** The paper encodes "the inverse affine transform" of the extrinsics: the
+  translation is the camera centre in the reference frame and the quaternion the camera's
+  orientation in it (VGGT's own head encodes camera-from-world; the two carry the same
+  information, the centre being the more directly geometric quantity);
+* **relative to the first view** (VGGT's training convention): the reference frame is view 0's
+  camera, whose encoding is then [0, 0, 0, 0, 0, 0, 1, fov_h, fov_w]. Re-expressing is
+  idempotent, so extrinsics already relative to view 0 pass unchanged. ``reference_frame="world"``
+  keeps the model frame (DeepCAD's normalized object frame), in which the program is written;
+* **layout** ``[t(3), quat_xyzw(4), fov_h, fov_w]``, the render engineer's
+  ``cadrecon.render.pose_encoding`` (VGGT's ``absT_quaR_FoV``: FoV height first, although the
+  paper writes ``[FOV_w, FOV_h]``). The FoVs carry the intrinsics relative to the image size.
+
+The decoder predicts the same encoding for the auxiliary camera loss (``losses.CameraLoss``);
+:func:`cameras_from_pose_encoding` turns it back into camera-from-world extrinsics and intrinsics.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from cadrecon.render.pose_encoding import (
+    extri_intri_to_pose_encoding,
+    invert_extrinsics,
+    pose_encoding_to_extri_intri,
+    relative_to_frame,
+)
+
+POSE_ENCODING_DIM = 9
+ReferenceFrame = Literal["first_view", "world"]
+
+
+def camera_pose_encoding(extrinsics: Tensor, intrinsics: Tensor, image_size_hw: Sequence[int],
+                         reference_frame: ReferenceFrame = "first_view") -> Tensor:
+    """Cameras (B, S, 3, 4) camera-from-world and (B, S, 3, 3) pixels -> (B, S, 9) (module doc)."""
+    if reference_frame == "first_view":
+        extrinsics = relative_to_frame(extrinsics, 0)
+    elif reference_frame != "world":
+        raise ValueError(f"reference_frame must be 'first_view' or 'world', got {reference_frame!r}")
+    return extri_intri_to_pose_encoding(invert_extrinsics(extrinsics), intrinsics, image_size_hw)
+
+
+def cameras_from_pose_encoding(pose_encoding: Tensor, image_size_hw: Sequence[int]) -> tuple[Tensor, Tensor]:
+    """Inverse of :func:`camera_pose_encoding` (in its reference frame): (..., 9) ->
+    (extrinsics (..., 3, 4) camera-from-world, intrinsics (..., 3, 3) with the centred principal point)."""
+    camera_to_world, intrinsics = pose_encoding_to_extri_intri(pose_encoding, image_size_hw)
+    return invert_extrinsics(camera_to_world), intrinsics
+
+
+def normalized_focal(fov: Tensor) -> Tensor:
+    """FoVs (..., 2) [fov_h, fov_w] -> focal lengths over image size (..., 2) [fy/H, fx/W].
+
+    f = size / (2 tan(fov / 2)), so f / size does not depend on the image size (paper's L_f).
+    """
+    return 0.5 / torch.tan(fov / 2)
+
+
+class CameraConditionEncoder(nn.Module):
+    """Cameras -> one token per view for the backbone's camera slot (paper eq. for c_i).
+
+    c = LayerNorm(Trunk(LayerNorm(MLP(PoseEncoding(P))))), where the trunk is a pre-norm
+    transformer over the S views of a sample (so each token knows the other cameras), padded
+    views masked out of its attention. A view without a camera (``has_camera`` False: padded,
+    withheld for the no-camera ablation, or a user without poses) gets a learned embedding in
+    place of MLP(PoseEncoding) before the trunk; its token still sees the other views' cameras.
+    """
+
+    def __init__(self, embed_dim: int = 1024, depth: int = 2, num_heads: int = 16, mlp_ratio: float = 4.0,
+                 dropout: float = 0.0, reference_frame: ReferenceFrame = "first_view") -> None:
+        super().__init__()
+        if reference_frame not in ("first_view", "world"):
+            raise ValueError(f"reference_frame must be 'first_view' or 'world', got {reference_frame!r}")
+        self.reference_frame = reference_frame
+        self.pose_mlp = nn.Sequential(
+            nn.Linear(POSE_ENCODING_DIM, embed_dim), nn.GELU(), nn.Linear(embed_dim, embed_dim))
+        self.missing_camera = nn.Parameter(torch.empty(embed_dim).normal_(std=0.02))
+        self.input_norm = nn.LayerNorm(embed_dim)
+        layer = nn.TransformerEncoderLayer(
+            embed_dim, num_heads, int(embed_dim * mlp_ratio), dropout,
+            activation="gelu", batch_first=True, norm_first=True)
+        self.trunk = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
+        self.output_norm = nn.LayerNorm(embed_dim)
+
+    def forward(self, extrinsics: Tensor, intrinsics: Tensor, image_size_hw: Sequence[int],
+                has_camera: Optional[Tensor] = None, view_mask: Optional[Tensor] = None) -> Tensor:
+        """extrinsics (B, S, 3, 4), intrinsics (B, S, 3, 3), masks (B, S) bool -> tokens (B, S, C).
+
+        Cameras are taken relative to view 0 (with ``reference_frame="first_view"``), so where
+        any view of a sample has a camera, view 0 must have one.
+        """
+        batch, views = extrinsics.shape[:2]
+        if has_camera is None:
+            has_camera = extrinsics.new_ones((batch, views), dtype=torch.bool)
+        if view_mask is not None:
+            has_camera = has_camera & view_mask
+        if self.reference_frame == "first_view" and bool((has_camera.any(1) & ~has_camera[:, 0]).any()):
+            raise ValueError("cameras are relative to view 0, but a sample has cameras for other views only")
+        # Views without a camera get an identity camera, so no NaN or inf from arbitrary padding
+        # values reaches the MLP (a masked-out NaN still poisons its weight gradients).
+        known = has_camera[..., None, None]
+        eye = torch.eye(3, 4, dtype=extrinsics.dtype, device=extrinsics.device)
+        extrinsics = torch.where(known, extrinsics, eye)
+        intrinsics = torch.where(known, intrinsics, torch.eye(3, dtype=intrinsics.dtype, device=intrinsics.device))
+        pose = camera_pose_encoding(extrinsics, intrinsics, image_size_hw, self.reference_frame)  # (B, S, 9)
+        tokens = self.pose_mlp(pose)  # (B, S, C)
+        tokens = torch.where(has_camera[..., None], tokens, self.missing_camera.to(tokens.dtype))
+        padding = None if view_mask is None else ~view_mask
+        tokens = self.trunk(self.input_norm(tokens), src_key_padding_mask=padding)
+        return self.output_norm(tokens)
+
+
+class CameraConditionDecoder(nn.Module):
+    """Per-view camera features (..., in_dim) -> predicted pose encoding (..., 9).
+
+    g = two Linear+ReLU layers; heads t = W_t g + b_t, q = W_q g + b_q (not normalised, like
+    VGGT's; the loss and ``quat_to_mat`` accept any scale), FoV = ReLU(W_f g + b_f). The FoV bias
+    starts at ``initial_fov`` (radians) so the ReLU starts active and the focal lengths finite.
+    """
+
+    def __init__(self, in_dim: int = 2048, hidden_dim: int = 1024, initial_fov: float = 0.85) -> None:
+        super().__init__()
+        self.trunk = nn.Sequential(
+            nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
+        self.translation = nn.Linear(hidden_dim, 3)
+        self.rotation = nn.Linear(hidden_dim, 4)
+        self.fov = nn.Linear(hidden_dim, 2)
+        nn.init.constant_(self.fov.bias, initial_fov)
+
+    def forward(self, camera_features: Tensor) -> Tensor:
+        hidden = self.trunk(camera_features)
+        fov = torch.relu(self.fov(hidden))  # [fov_h, fov_w]
+        return torch.cat([self.translation(hidden), self.rotation(hidden), fov], dim=-1)  # (..., 9)

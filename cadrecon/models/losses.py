@@ -1,0 +1,157 @@
+"""Loss heads (registry ``loss``) and their weighted sum (paper §III-D).
+
+L_total = L_CAD + lambda * L_cam with L_CAD = L_type + beta * L_param, beta = 2, lambda = 1.
+
+Every head is a module whose ``forward`` takes named tensors and returns a dict of named
+components with the head's own weighted sum under ``"total"``. :class:`LossSet` builds the heads a
+config lists (``[{"name": "cad", "weight": 1.0, "init_args": {...}}, ...]``; leave a head out, or
+give it weight 0, to switch it off) and feeds each head the inputs its ``forward`` names:
+
+    command_logits  (B, L, 6)          args_logits  (B, L, 16, 256)   from the sequence decoder
+    cad             (B, L, 17) int64   the target program padded with EOS rows (data batch)
+    camera_pred     (B, S, 9)          the camera decoder's pose encoding
+    camera_target   (B, S, 9)          ``camera.camera_pose_encoding`` of the GT cameras
+    camera_valid    (B, S) bool        views that are real and have a GT camera
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from typing import Any, Dict, Literal, Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from cadrecon.cad.constants import CMD_ARGS_MASK, EOS_IDX
+from cadrecon.models.camera import normalized_focal
+from cadrecon.registry import Registry
+
+LOSSES: Registry[nn.Module] = Registry("loss")
+
+
+def program_positions(commands: Tensor) -> Tensor:
+    """(B, L) target commands -> (B, L) bool: positions up to and including the first EOS.
+
+    DeepCAD's extended padding mask (``model_utils._get_padding_mask(..., extended=True)``): the
+    network is taught where the program stops, not what follows.
+    """
+    is_eos = (commands == EOS_IDX).long()
+    return (is_eos.cumsum(1) - is_eos) == 0  # no EOS strictly before the position
+
+
+@LOSSES.register("cad")
+class CADLoss(nn.Module):
+    """Cross-entropy on commands + ``args_weight`` x cross-entropy on the arguments the target
+    command uses (``CMD_ARGS_MASK``; 256 classes, codes as stored).
+
+    Commands: mean over the positions of :func:`program_positions`, pooled over the batch.
+    Arguments, ``args_reduction``:
+
+    * ``"per_command"`` (the paper's L_param): per position the mean over its used arguments, then
+      the mean over positions that use any (SOL/EOS rows have none), pooled over the batch; an
+      Ext row (11 args) then weighs as much as a Line row (2);
+    * ``"pooled"`` (DeepCAD's ``loss.py``): the mean over all used arguments of the batch.
+    """
+
+    def __init__(self, args_weight: float = 2.0, args_reduction: Literal["per_command", "pooled"] = "per_command"
+                 ) -> None:
+        super().__init__()
+        if args_reduction not in ("per_command", "pooled"):
+            raise ValueError(f"args_reduction must be 'per_command' or 'pooled', got {args_reduction!r}")
+        self.args_weight = args_weight
+        self.args_reduction = args_reduction
+        self.register_buffer("cmd_args_mask", torch.as_tensor(CMD_ARGS_MASK, dtype=torch.bool), persistent=False)
+
+    def forward(self, command_logits: Tensor, args_logits: Tensor, cad: Tensor) -> Dict[str, Tensor]:
+        commands, args = cad[..., 0].long(), cad[..., 1:].long()  # (B, L), (B, L, 16)
+        positions = program_positions(commands)
+        command_loss = F.cross_entropy(command_logits[positions].float(), commands[positions])
+        used = self.cmd_args_mask[commands] & positions[..., None]  # (B, L, 16)
+        # Unused targets are -1; clamp them to a valid class, the mask drops them.
+        ce = F.cross_entropy(args_logits.flatten(0, 2).float(), args.clamp(min=0).flatten(),
+                             reduction="none").view_as(used) * used
+        if self.args_reduction == "pooled":
+            args_loss = ce.sum() / used.sum().clamp(min=1)
+        else:
+            n_used = used.sum(-1)  # (B, L)
+            per_position = ce.sum(-1) / n_used.clamp(min=1)
+            args_loss = per_position.sum() / (n_used > 0).sum().clamp(min=1)
+        return {"command": command_loss, "args": args_loss, "total": command_loss + self.args_weight * args_loss}
+
+
+@LOSSES.register("camera")
+class CameraLoss(nn.Module):
+    """L_cam = L_t + L_q + L_f (each with its weight), means over the valid views of the batch.
+
+    L_t = sum |t_hat - t|; L_q = min(sum |q_hat - q|, sum |q_hat + q|) (q and -q are one
+    rotation); L_f = |fx_hat/W - fx/W| + |fy_hat/H - fy/H| from the FoVs. Predicted FoVs are
+    clamped to [min_fov, pi - min_fov] first, so a FoV at the ReLU's 0 gives a large but finite
+    focal length.
+    """
+
+    def __init__(self, translation_weight: float = 1.0, rotation_weight: float = 1.0, focal_weight: float = 1.0,
+                 min_fov: float = 0.01) -> None:
+        super().__init__()
+        self.weights = {"translation": translation_weight, "rotation": rotation_weight, "focal": focal_weight}
+        self.min_fov = min_fov
+
+    def forward(self, camera_pred: Tensor, camera_target: Tensor, camera_valid: Tensor) -> Dict[str, Tensor]:
+        pred, target = camera_pred[camera_valid].float(), camera_target[camera_valid].float()  # (N, 9)
+        count = max(len(pred), 1)  # no valid view: every term is 0
+        q_pred, q_target = pred[:, 3:7], target[:, 3:7]
+        fov = pred[:, 7:9].clamp(self.min_fov, math.pi - self.min_fov)
+        parts = {
+            "translation": (pred[:, :3] - target[:, :3]).abs().sum(-1),
+            "rotation": torch.minimum((q_pred - q_target).abs().sum(-1), (q_pred + q_target).abs().sum(-1)),
+            "focal": (normalized_focal(fov) - normalized_focal(target[:, 7:9])).abs().sum(-1),
+        }
+        out = {name: value.sum() / count for name, value in parts.items()}
+        out["total"] = sum(self.weights[name] * out[name] for name in parts)
+        return out
+
+
+class LossSet(nn.Module):
+    """The weighted sum of the configured loss heads.
+
+    ``terms``: entries ``{"name": <registered loss>, "weight": float (default 1), "init_args": dict}``.
+    ``forward(**inputs)`` returns ``{"loss": sum of weight x head total, "<name>/<component>": ...}``;
+    an input a head needs but was not given raises a KeyError naming both.
+    """
+
+    def __init__(self, terms: Sequence[Mapping[str, Any]] = ({"name": "cad"}, {"name": "camera"})) -> None:
+        super().__init__()
+        self.heads = nn.ModuleDict()
+        self.weights: Dict[str, float] = {}
+        self.inputs: Dict[str, tuple[str, ...]] = {}
+        listed = set()
+        for term in terms:
+            unknown = set(term) - {"name", "weight", "init_args"}
+            if "name" not in term or unknown:
+                raise ValueError(f"a loss term needs 'name' and may have 'weight', 'init_args'; got {dict(term)}")
+            name, weight = term["name"], float(term.get("weight", 1.0))
+            if name in listed:
+                raise ValueError(f"loss {name!r} is listed twice")
+            listed.add(name)
+            if weight == 0.0:
+                continue
+            head = LOSSES.build(name, **dict(term.get("init_args", {})))
+            self.heads[name] = head
+            self.weights[name] = weight
+            self.inputs[name] = tuple(inspect.signature(head.forward).parameters)
+
+    def forward(self, **inputs: Tensor) -> Dict[str, Tensor]:
+        if not self.heads:
+            raise ValueError("no loss head is switched on")
+        out: Dict[str, Tensor] = {}
+        total = 0.0
+        for name, head in self.heads.items():
+            missing = [key for key in self.inputs[name] if key not in inputs]
+            if missing:
+                raise KeyError(f"loss {name!r} needs {missing}; given {sorted(inputs)}")
+            parts = head(**{key: inputs[key] for key in self.inputs[name]})
+            out.update({f"{name}/{key}": value for key, value in parts.items()})
+            total = total + self.weights[name] * parts["total"]
+        out["loss"] = total
+        return out
