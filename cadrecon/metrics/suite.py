@@ -1,0 +1,101 @@
+"""The metrics of one evaluation stage, fed with decoded programs and GT point clouds.
+
+``ProgramMetrics`` bundles ACC_cmd, ACC_param, the per-primitive accuracies and, when
+``geometry`` is on, the Chamfer distance and invalid rate of the DeepCAD protocol (each
+prediction built into a solid in the kernel's worker pool, one pool per stage so its start-up
+is paid once). Every member is a torchmetrics ``Metric``, so values are exact under DDP.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from cadrecon.metrics.accuracy import CommandAccuracy, ParameterAccuracy, PrimitiveAccuracy, pad_programs
+from cadrecon.metrics.geometry import ChamferDistance, InvalidRate
+
+# keys of the flat result, as the paper's tables and DeepCAD's report name them
+PRIMITIVE_KEYS = {"Line": "acc_line", "Arc": "acc_arc", "Circle": "acc_circle", "Ext-Plane": "acc_ext_plane",
+                  "Ext-Trans": "acc_ext_trans", "Ext-Extent": "acc_ext_extent"}
+
+
+class ProgramMetrics(nn.Module):
+    """Metrics of predicted programs against GT programs (and GT surface points)."""
+
+    def __init__(self, prefix: str = "", geometry: bool = True, workers: int = 2, timeout_s: float = 30.0,
+                 seed: int = 0) -> None:
+        super().__init__()
+        self.prefix = prefix
+        self.geometry = geometry
+        self.workers, self.timeout_s, self.seed = workers, timeout_s, seed
+        self.acc_cmd = CommandAccuracy()
+        # "omit": a shape without an eligible row (every command wrong) is left out of the mean
+        # rather than turning the whole run's ACC_param into NaN, as DeepCAD's script would.
+        self.acc_param = ParameterAccuracy(nan_policy="omit")
+        self.primitives = PrimitiveAccuracy()
+        if geometry:
+            self.chamfer = ChamferDistance()
+            self.invalid = InvalidRate()
+        self._pool = None
+
+    def update(self, programs: Sequence[np.ndarray], target: Tensor, points: Optional[Tensor] = None,
+               ids: Optional[Sequence[str]] = None) -> None:
+        """programs: B unpadded (N_i, 17) predictions; target (B, L, 17) padded GT; points (B, M, 3)."""
+        preds = pad_programs(programs).to(target.device)
+        target = target.long()
+        self.acc_cmd.update(preds, target)
+        self.acc_param.update(preds, target)
+        self.primitives.update(preds, target)
+        if not self.geometry:
+            return
+        if points is None:
+            raise ValueError("geometry metrics need the GT points of each sample")
+        from cadrecon.metrics.reconstruction import score_reconstructions
+
+        ids = list(ids) if ids is not None else [str(i) for i in range(len(programs))]
+        scores = score_reconstructions(ids, list(programs), list(points.detach().cpu().numpy()),
+                                       seed=self.seed, pool=self._worker_pool())
+        distances = [s.chamfer for s in scores if not s.invalid]
+        self.chamfer.update(torch.tensor(distances, dtype=torch.float64))
+        self.invalid.update(torch.tensor([s.invalid for s in scores]))
+
+    def _worker_pool(self):
+        if self._pool is None:
+            from cadrecon.cad.pool import WorkerPool
+
+            self._pool = WorkerPool(workers=self.workers, timeout_s=self.timeout_s)
+        return self._pool
+
+    def compute_flat(self) -> Dict[str, Tensor]:
+        """``{prefix + key: scalar}`` with the keys of ``cadrecon eval deepcad``."""
+        out = {"acc_cmd": self.acc_cmd.compute(), "acc_param": self.acc_param.compute()}
+        for name, value in self.primitives.compute().items():
+            out[PRIMITIVE_KEYS.get(name, name)] = value
+        if self.geometry:
+            chamfer = self.chamfer.compute()
+            out.update(cd_mean=chamfer["mean"], cd_trimmed_mean=chamfer["trimmed_mean"],
+                       cd_median=chamfer["median"], invalid_ratio=self.invalid.compute())
+        return {self.prefix + k: v.double() if torch.is_tensor(v) else torch.tensor(v, dtype=torch.float64)
+                for k, v in out.items()}
+
+    def reset(self) -> None:
+        for metric in (self.acc_cmd, self.acc_param, self.primitives):
+            metric.reset()
+        if self.geometry:
+            self.chamfer.reset()
+            self.invalid.reset()
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+
+def finite_or_none(value: float) -> Optional[float]:
+    """JSON has no NaN: report a metric that could not be computed as null."""
+    return None if value is None or math.isnan(value) else float(value)

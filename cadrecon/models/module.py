@@ -1,0 +1,262 @@
+"""The VGGT-CAD LightningModule: posed views -> program logits, losses, metrics.
+
+    images (B,S,3,H,W) ─┐                         ┌─ camera slot (B,S,2C) ─► camera decoder ─► pose enc (B,S,9)
+    cameras ─► camera encoder ─► tokens (B,S,C) ─►│ backbone (VGGT)
+                                                  └─ patch tokens (B,S,h,w,2C) ─► aggregator ─► z (B,d_z)
+    z ─► non-autoregressive decoder ─► command logits (B,60,6), argument logits (B,60,16,256)
+
+Every choice the paper ablates is a constructor argument, so an ablation is a config override:
+``camera_input`` (no-camera baseline), ``camera_decoder`` (camera reconstruction loss),
+``aggregator`` (attention / mean / max), ``finetune`` (lora / full / frozen), ``backbone``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from cadrecon.cad.constants import MAX_TOTAL_LEN
+from cadrecon.models import backbones
+from cadrecon.models.aggregators import AGGREGATORS
+from cadrecon.models.camera import CameraConditionDecoder, CameraConditionEncoder, camera_pose_encoding
+from cadrecon.models.decoder import ProgramLogits, SequenceDecoder
+from cadrecon.models.finetune import apply_finetuning, parameter_counts
+from cadrecon.models.losses import LossSet
+from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
+
+log = logging.getLogger(__name__)
+
+
+class CadReconModule(pl.LightningModule):
+    """VGGT-CAD (paper §III).
+
+    Args:
+        backbone: registered backbone name (``vggt``, ``frame``).
+        backbone_kwargs: the backbone's own arguments (VGGT's Aggregator arguments for ``vggt``).
+        backbone_checkpoint: official VGGT weights: a local file or a hub id such as
+            ``facebook/VGGT-1B`` (only then is the network used).
+        finetune: ``lora`` (paper), ``full`` (SFT) or ``frozen``.
+        lora_rank / lora_alpha / lora_dropout / lora_targets: LoRA settings (targets: module
+            name suffixes or a regex; None keeps the fine-tuning module's default).
+        feature_layer: which backbone layer feeds the aggregator and the camera decoder.
+        camera_input: encode the cameras into the camera slot; False keeps VGGT's own camera
+            token (the paper's no-camera baseline).
+        camera_decoder: reconstruct each view's camera from its camera-slot feature (+ loss).
+        camera_encoder_kwargs: arguments of :class:`CameraConditionEncoder` (depth = L_cam, ...).
+        camera_decoder_kwargs: arguments of :class:`CameraConditionDecoder`.
+        aggregator: registered cross-view aggregator (``attention``, ``mean``, ``max``).
+        aggregator_kwargs: its arguments beyond input/latent sizes.
+        latent_dim: size of the global latent z.
+        decoder_kwargs: arguments of :class:`SequenceDecoder` (d_model, num_layers, ...).
+        losses: loss terms ``[{"name", "weight", "init_args"}]``; the camera term is dropped
+            when ``camera_decoder`` is False.
+        lr / weight_decay / betas: Adam (paper: lr 1e-3); weight decay > 0 switches to AdamW.
+        scheduler: ``constant`` or ``cosine`` (with ``warmup_steps`` of linear warm-up).
+        constrained_decoding: decode predictions with the grammar (else plain argmax).
+        beam_size: beam width of the constrained decoder.
+        eval_geometry: compute Chamfer distance and invalid rate at test time (builds solids).
+        eval_workers / eval_timeout_s / eval_seed: the solid-building pool and sampling seed.
+    """
+
+    def __init__(
+        self,
+        backbone: str = "vggt",
+        backbone_kwargs: Optional[Dict[str, Any]] = None,
+        backbone_checkpoint: Optional[str] = None,
+        finetune: str = "lora",
+        lora_rank: int = 32,
+        lora_alpha: Optional[float] = None,
+        lora_dropout: float = 0.0,
+        lora_targets: Optional[List[str] | str] = None,
+        feature_layer: int = -1,
+        camera_input: bool = True,
+        camera_decoder: bool = True,
+        camera_encoder_kwargs: Optional[Dict[str, Any]] = None,
+        camera_decoder_kwargs: Optional[Dict[str, Any]] = None,
+        aggregator: str = "attention",
+        aggregator_kwargs: Optional[Dict[str, Any]] = None,
+        latent_dim: int = 256,
+        decoder_kwargs: Optional[Dict[str, Any]] = None,
+        losses: Optional[List[Dict[str, Any]]] = None,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        betas: Sequence[float] = (0.9, 0.999),
+        scheduler: str = "constant",
+        warmup_steps: int = 0,
+        constrained_decoding: bool = True,
+        beam_size: int = 4,
+        eval_geometry: bool = True,
+        eval_workers: int = 2,
+        eval_timeout_s: float = 30.0,
+        eval_seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        if scheduler not in ("constant", "cosine"):
+            raise ValueError(f"scheduler must be 'constant' or 'cosine', got {scheduler!r}")
+
+        kwargs = dict(backbone_kwargs or {})
+        kwargs.setdefault("output_layers", [feature_layer])
+        self.backbone = backbones.build(backbone, **kwargs)
+        if backbone_checkpoint:
+            from cadrecon.models.backbones.checkpoint import load_backbone_weights
+
+            report = load_backbone_weights(self.backbone, backbone_checkpoint)
+            log.info("backbone weights from %s: %s", backbone_checkpoint, report)
+        apply_finetuning(self.backbone, finetune, rank=lora_rank, alpha=lora_alpha,
+                         dropout=lora_dropout, target_modules=lora_targets)
+
+        feature_dim = self.backbone.output_dim
+        self.camera_encoder = (CameraConditionEncoder(embed_dim=self.backbone.embed_dim,
+                                                      **(camera_encoder_kwargs or {}))
+                               if camera_input else None)
+        self.camera_head = (CameraConditionDecoder(in_dim=feature_dim, **(camera_decoder_kwargs or {}))
+                            if camera_decoder else None)
+        self.aggregator = AGGREGATORS.build(aggregator, in_channels=feature_dim, latent_dim=latent_dim,
+                                            **(aggregator_kwargs or {}))
+        self.decoder = SequenceDecoder(latent_dim=latent_dim, **(decoder_kwargs or {}))
+        terms = losses if losses is not None else [{"name": "cad", "weight": 1.0},
+                                                    {"name": "camera", "weight": 1.0}]
+        if not camera_decoder:
+            terms = [t for t in terms if t["name"] != "camera"]
+        self.losses = LossSet(terms)
+        self._init_metrics()
+
+    # ------------------------------------------------------------------ model
+    def forward(self, batch: Mapping[str, Any]) -> Dict[str, Tensor]:
+        images: Tensor = batch["images"]  # (B, S, 3, H, W)
+        view_mask: Tensor = batch["view_mask"]  # (B, S)
+        height, width = images.shape[-2:]
+        camera_tokens = None
+        if self.camera_encoder is not None:
+            camera_tokens = self.camera_encoder(batch["extrinsics"], batch["intrinsics"], (height, width),
+                                                has_camera=batch["has_camera"], view_mask=view_mask)
+        layers, patch_start = self.backbone(images, camera_tokens)
+        features = layers[-1]  # (B, S, P, 2C): the one requested layer
+        grid_h, grid_w = self.backbone.patch_grid(height, width)
+        patches = features[:, :, patch_start:].unflatten(2, (grid_h, grid_w))  # (B, S, h, w, 2C)
+        aggregated = self.aggregator(patches.float(), view_mask)
+        logits: ProgramLogits = self.decoder(aggregated.latent)
+        out = {"command_logits": logits.command_logits, "args_logits": logits.args_logits,
+               "view_weights": aggregated.view_weights}
+        if self.camera_head is not None:
+            out["camera_pred"] = self.camera_head(features[:, :, 0].float())  # (B, S, 9)
+        return out
+
+    def _losses(self, batch: Mapping[str, Any], out: Mapping[str, Tensor]) -> Dict[str, Tensor]:
+        inputs = {"command_logits": out["command_logits"], "args_logits": out["args_logits"],
+                  "cad": batch["cad"]}
+        if self.camera_head is not None:
+            height, width = batch["images"].shape[-2:]
+            # Shards always carry the GT cameras, also when they are withheld from the input
+            # (no-camera ablation), so every real view supervises the camera decoder.
+            reference = self.camera_encoder.reference_frame if self.camera_encoder else "first_view"
+            target = camera_pose_encoding(batch["extrinsics"], batch["intrinsics"], (height, width), reference)
+            inputs.update(camera_pred=out["camera_pred"], camera_target=target, camera_valid=batch["view_mask"])
+        return self.losses(**inputs)
+
+    # --------------------------------------------------------------- training
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        out = self(batch)
+        losses = self._losses(batch, out)
+        batch_size = batch["images"].shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=batch_size,
+                      prog_bar=False)
+        self.log("train/loss_step", losses["loss"].detach(), prog_bar=True, batch_size=batch_size)
+        return losses["loss"]
+
+    def configure_optimizers(self) -> Dict[str, Any]:
+        hp = self.hparams
+        params = [p for p in self.parameters() if p.requires_grad]
+        optimizer_cls = torch.optim.AdamW if hp.weight_decay > 0 else torch.optim.Adam
+        optimizer = optimizer_cls(params, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        if hp.scheduler == "constant" and hp.warmup_steps == 0:
+            return {"optimizer": optimizer}
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = min(hp.warmup_steps, total - 1)
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / (warmup + 1)
+            if hp.scheduler == "constant":
+                return 1.0
+            progress = (step - warmup) / max(1, total - warmup)
+            return 0.5 * (1.0 + float(np.cos(np.pi * min(1.0, progress))))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def on_fit_start(self) -> None:
+        counts = parameter_counts(self)
+        backbone_counts = parameter_counts(self.backbone)
+        log.info("parameters: %s trainable of %s (backbone %s of %s)", f"{counts['trainable']:,}",
+                 f"{counts['total']:,}", f"{backbone_counts['trainable']:,}", f"{backbone_counts['total']:,}")
+
+    # ------------------------------------------------------------- evaluation
+    def _init_metrics(self) -> None:
+        hp = self.hparams
+        # Validation runs every epoch: sequence metrics only; the test adds the solids.
+        self.val_metrics = ProgramMetrics(prefix="val/", geometry=False)
+        self.test_metrics = ProgramMetrics(prefix="test/", geometry=hp.eval_geometry, workers=hp.eval_workers,
+                                           timeout_s=hp.eval_timeout_s, seed=hp.eval_seed)
+
+    def decode(self, out: Mapping[str, Tensor]) -> List[np.ndarray]:
+        """Logits -> one unpadded (N, 17) program per sample (constrained or argmax)."""
+        from cadrecon.cad.constrained import argmax_decode, constrained_decode
+
+        commands = out["command_logits"].detach().float().cpu().numpy()
+        args = out["args_logits"].detach().float().cpu().numpy()
+        if self.hparams.constrained_decoding:
+            return [constrained_decode(c, a, beam_size=self.hparams.beam_size) for c, a in zip(commands, args)]
+        return [argmax_decode(c, a) for c, a in zip(commands, args)]
+
+    def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> Dict[str, Any]:
+        out = self(batch)
+        losses = self._losses(batch, out)
+        batch_size = batch["images"].shape[0]
+        self.log(f"{stage}/loss", losses["loss"], batch_size=batch_size, sync_dist=False, on_epoch=True,
+                 on_step=False)
+        programs = self.decode(out)
+        metrics.update(programs, batch["cad"], points=batch.get("points"), ids=batch["id"])
+        return {"programs": programs, "view_weights": out["view_weights"].detach().cpu()}
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        self._evaluate(batch, self.val_metrics, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        results = self.val_metrics.compute_flat()
+        self.log_dict(results, sync_dist=False)
+        self.val_metrics.reset()
+        if self.trainer.state.fn == "validate" and self.trainer.is_global_zero:
+            self._write_metrics_json("validate", results)
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        self._evaluate(batch, self.test_metrics, "test")
+
+    def on_test_epoch_end(self) -> None:
+        results = self.test_metrics.compute_flat()
+        self.log_dict(results, sync_dist=False)
+        self.test_metrics.reset()
+        if self.trainer.is_global_zero:
+            self._write_metrics_json("test", results)
+
+    def _write_metrics_json(self, stage: str, results: Mapping[str, Tensor]) -> None:
+        root = Path(self.trainer.log_dir or self.trainer.default_root_dir)
+        root.mkdir(parents=True, exist_ok=True)
+        values = {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in results.items()}
+        path = root / f"{stage}_metrics.json"
+        path.write_text(json.dumps(values, indent=2, sort_keys=True))
+        log.info("wrote %s", path)
+
+    def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> Dict[str, Any]:
+        out = self(batch)
+        return {"id": batch["id"], "programs": self.decode(out),
+                "view_weights": out["view_weights"].detach().cpu(),
+                "view_index": batch["view_index"].cpu()}
