@@ -249,3 +249,26 @@ def test_argmax_decode_blanks_unused_arguments() -> None:
     assert (lines[:, 3:] == -1).all() and (lines[:, 1:3] >= 0).all()
     assert len(truncate_at_eos(out)) == (np.argmax(out[:, 0] == EOS_IDX) + 1 if (out[:, 0] == EOS_IDX).any()
                                          else MAX_TOTAL_LEN)
+
+
+@pytest.mark.slow
+def test_random_logits_decode_and_build_or_fail_only_geometrically() -> None:
+    from cadrecon.cad.errors import CadError
+    from cadrecon.cad.kernel import KernelError, build_solid
+    from cadrecon.cad.sequence import CADSequence
+
+    outcomes = {"built": 0, "kernel_error": 0, "argmax_not_a_program": 0}
+    for seed in range(8):
+        cmd, args = random_logits(seed, scale=(0.1, 1.0, 10.0)[seed % 3], length=20)
+        try:
+            CADSequence.from_vector(truncate_at_eos(argmax_decode(cmd, args)))
+        except CadError:
+            outcomes["argmax_not_a_program"] += 1
+        geometry = CADSequence.from_vector(constrained_decode(cmd, args, beam_size=4)).to_geometry()
+        try:
+            build_solid(geometry)  # a BuildResult, valid solid or not
+            outcomes["built"] += 1
+        except KernelError:  # the kernel's geometric failures are allowed
+            outcomes["kernel_error"] += 1
+    assert outcomes["built"] + outcomes["kernel_error"] == 8
+    assert outcomes["argmax_not_a_program"] == 8
