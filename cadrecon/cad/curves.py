@@ -186,6 +186,9 @@ class Arc:
 
     def reversed(self) -> "Arc":
         # The mid point (hence the geometry) stays; only the travel direction and its flag flip.
+        # A degenerate arc is a point: it has no direction to reverse and keeps its flag.
+        if self.degenerate:
+            return self
         ccw = None if self.ccw is None else 1 - self.ccw
         return Arc(self.end, self.start, self.mid, self.center, self.radius,
                    self.start_angle, self.end_angle, ccw)

@@ -15,8 +15,9 @@ canonicalizes any other valid vector.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
@@ -59,12 +60,25 @@ def program_rows(vec) -> np.ndarray:
     return rows
 
 
+@contextmanager
+def _attributed(source: Optional[str]) -> Iterator[None]:
+    """Name ``source`` in any CadError raised inside, unless it already names one."""
+    try:
+        yield
+    except CadError as error:
+        if error.source is None:
+            error.source = source
+        raise
+
+
 @dataclass(frozen=True, eq=False)
 class CADSequence:
-    """At least one extrusion; ``bbox`` = [max_point, min_point] of the final solid (JSON only)."""
+    """At least one extrusion; ``bbox`` = [max_point, min_point] of the final solid (JSON only);
+    ``source`` (a file name, when known) is named in the errors of every later step."""
 
     extrudes: tuple
     bbox: Optional[np.ndarray] = None  # (2, 3)
+    source: Optional[str] = None
 
     def __post_init__(self) -> None:
         if not self.extrudes:
@@ -80,7 +94,7 @@ class CADSequence:
     @staticmethod
     def from_dict(data: dict, source: Optional[str] = None) -> "CADSequence":
         """A DeepCAD ``cad_json`` dict; ``source`` (a file name) is attached to any error."""
-        try:
+        with _attributed(source):
             try:
                 items, properties = data["sequence"], data["properties"]
                 box = properties["bounding_box"]
@@ -95,15 +109,11 @@ class CADSequence:
             except (KeyError, TypeError, AttributeError, IndexError, ValueError) as exc:
                 raise MalformedSource(f"unexpected cad_json structure: {type(exc).__name__} {exc}") from exc
             if not extrudes:
-                raise EmptyProgram("no extrusion with a profile (every ExtrudeFeature has 'profiles': [])")
-            return CADSequence(tuple(extrudes), bbox)
-        except CadError as error:
-            if error.source is None:
-                error.source = source
-            raise
+                raise EmptyProgram("no extrusion (no ExtrudeFeature, or every one has 'profiles': [])")
+            return CADSequence(tuple(extrudes), bbox, source)
 
     @staticmethod
-    def from_vector(vec) -> "CADSequence":
+    def from_vector(vec, source: Optional[str] = None) -> "CADSequence":
         """Decode an (N, 17) vector as DeepCAD's ``CADSequence.from_vector(vec, is_numerical=True)``.
 
         Blocks end at Ext rows and must start with SOL; rows after the last Ext are ignored, as
@@ -111,12 +121,14 @@ class CADSequence:
         decode, and for used arguments outside their code range (-1 included), arc sweep 0 and
         circle radius 0 (no geometry). The input is never modified.
         """
-        rows = program_rows(vec)
-        ends = np.flatnonzero(rows[:, 0] == EXT_IDX)
-        if not ends.size:
-            raise InvalidVector("no Ext row: a program needs at least one sketch-extrude block")
-        starts = np.concatenate([[0], ends[:-1] + 1])
-        return CADSequence(tuple(Extrude.from_vector(rows[a:b + 1], int(a)) for a, b in zip(starts, ends)))
+        with _attributed(source):
+            rows = program_rows(vec)
+            ends = np.flatnonzero(rows[:, 0] == EXT_IDX)
+            if not ends.size:
+                raise InvalidVector("no Ext row: a program needs at least one sketch-extrude block")
+            starts = np.concatenate([[0], ends[:-1] + 1])
+            extrudes = tuple(Extrude.from_vector(rows[a:b + 1], int(a)) for a, b in zip(starts, ends))
+        return CADSequence(extrudes, source=source)
 
     def normalized(self, size: float = 1.0) -> "CADSequence":
         """Scale about the world origin (no centering) so that max |bbox coordinate| = 0.75 * size."""
@@ -124,13 +136,15 @@ class CADSequence:
             raise ValueError("normalized() needs the JSON bounding box")
         extent = np.max(np.abs(self.bbox))
         if not np.isfinite(extent) or extent <= 0:
-            raise MalformedSource(f"degenerate bounding box {self.bbox.tolist()}")
+            raise MalformedSource(f"degenerate bounding box {self.bbox.tolist()}", source=self.source)
         scale = size * NORM_FACTOR / extent
-        return CADSequence(tuple(e.transformed(0.0, scale) for e in self.extrudes), self.bbox * scale)
+        return CADSequence(tuple(e.transformed(0.0, scale) for e in self.extrudes), self.bbox * scale, self.source)
 
     def quantized(self) -> "CADSequence":
         """256-level codes of every argument (DeepCAD's ``numericalize``); call on a normalized sequence."""
-        return CADSequence(tuple(e.quantized(f"extrusion {i}") for i, e in enumerate(self.extrudes)), self.bbox)
+        with _attributed(self.source):
+            extrudes = tuple(e.quantized(f"extrusion {i}") for i, e in enumerate(self.extrudes))
+        return CADSequence(extrudes, self.bbox, self.source)
 
     def to_vector(self) -> np.ndarray:
         """(N, 17) int64 ending with one EOS row, unpadded like DeepCAD's ``cad_vec`` files.
@@ -141,12 +155,13 @@ class CADSequence:
         """
         if not self.is_quantized:
             raise ValueError("to_vector needs a quantized sequence (call quantized() first)")
-        if len(self.extrudes) > MAX_N_EXT:
-            raise LimitExceeded("MAX_N_EXT", len(self.extrudes), MAX_N_EXT, "sequence (extrusions)")
-        blocks = [e.to_vector(f"extrusion {i}") for i, e in enumerate(self.extrudes)]
-        vec = np.concatenate(blocks + [EOS_VEC[np.newaxis].astype(np.int64)], axis=0)
-        if len(vec) > MAX_TOTAL_LEN:
-            raise LimitExceeded("MAX_TOTAL_LEN", len(vec), MAX_TOTAL_LEN, "vector (rows, EOS included)")
+        with _attributed(self.source):
+            if len(self.extrudes) > MAX_N_EXT:
+                raise LimitExceeded("MAX_N_EXT", len(self.extrudes), MAX_N_EXT, "sequence (extrusions)")
+            blocks = [e.to_vector(f"extrusion {i}") for i, e in enumerate(self.extrudes)]
+            vec = np.concatenate(blocks + [EOS_VEC[np.newaxis].astype(np.int64)], axis=0)
+            if len(vec) > MAX_TOTAL_LEN:
+                raise LimitExceeded("MAX_TOTAL_LEN", len(vec), MAX_TOTAL_LEN, "vector (rows, EOS included)")
         return vec
 
     def to_geometry(self) -> ProgramGeom:

@@ -26,17 +26,22 @@ def _bbox_of(parts) -> np.ndarray:
     return np.stack([corners.min(axis=0), corners.max(axis=0)], axis=0)
 
 
+def _allclose(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.allclose(a, b)`` for two 2-D points (same formula and defaults, without its overhead)."""
+    return all(abs(float(p) - float(q)) <= 1e-08 + 1e-05 * abs(float(q)) for p, q in zip(a, b))
+
+
 def _canonical_curve_order(curves: Sequence[Curve]) -> List[Curve]:
     """DeepCAD's ``Loop.reorder``, step for step (its tolerances and tie-breaks decide codes)."""
     curves = list(curves)
     if len(curves) <= 1:
         return curves
     # Flip curves so that they chain head to tail.
-    if np.allclose(curves[0].start, curves[1].start) or np.allclose(curves[0].start, curves[1].end):
+    if _allclose(curves[0].start, curves[1].start) or _allclose(curves[0].start, curves[1].end):
         curves[0] = curves[0].reversed()
     first, sx, sy = -1, 10000, 10000
     for i in range(len(curves)):
-        if i < len(curves) - 1 and np.allclose(curves[i].end, curves[i + 1].end):
+        if i < len(curves) - 1 and _allclose(curves[i].end, curves[i + 1].end):
             curves[i + 1] = curves[i + 1].reversed()
         x, y = np.round(curves[i].start[0], 6), np.round(curves[i].start[1], 6)
         if x < np.round(sx, 6) or (x == np.round(sx, 6) and y < np.round(sy, 6)):

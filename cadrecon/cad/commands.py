@@ -1,0 +1,194 @@
+"""``cadrecon cad ...``: batch commands over CAD programs.
+
+Every command takes files and folders, never stops on a bad model, and writes
+``OUT/report.json`` = ``{id: {"status": ..., "reason": ...}}`` beside its outputs; ``reason`` is
+None exactly when the status is ``ok``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from cadrecon.cad.deepcad_io import deepcad_id, id_file_name, read_cad_json, read_cad_vec
+from cadrecon.cad.errors import CadError, MalformedSource
+from cadrecon.cad.geometry import ProgramGeom
+from cadrecon.cad.sequence import CADSequence
+
+REPORT_NAME = "report.json"
+VECTOR_SUFFIXES = (".npy", ".h5")
+BUILD_SUFFIXES = (".json",) + VECTOR_SUFFIXES
+POINTS_SUFFIX = "_points.ply"  # surface samples: DeepCAD's point-cloud PLY (float32 vertices)
+
+Report = Dict[str, Dict[str, object]]
+
+
+def find_sources(src: Iterable[str], suffixes: Sequence[str]) -> List[Path]:
+    """Files named in ``src`` plus, for each folder, every file below it with one of ``suffixes``.
+
+    Sorted per argument, duplicates dropped; a path that does not exist is an error up front
+    (a typo should not produce an empty report).
+    """
+    found: List[Path] = []
+    for entry in src:
+        path = Path(entry)
+        if path.is_dir():
+            found += sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in suffixes)
+        elif path.is_file():
+            found.append(path)
+        else:
+            raise FileNotFoundError(f"no such file or folder: {entry}")
+    return list(dict.fromkeys(found))
+
+
+def _progress(items: Iterable, total: int, what: str) -> Iterable:
+    from tqdm import tqdm
+
+    return tqdm(items, total=total, desc=what, unit="model", file=sys.stderr, disable=total < 2)
+
+
+def _entry(status: str, reason: Optional[str] = None, **extra: object) -> Dict[str, object]:
+    return {"status": status, "reason": reason, **extra}
+
+
+def _error_entry(error: Exception) -> Dict[str, object]:
+    """A CadError keeps its status; anything else is a failure of this one model."""
+    if isinstance(error, CadError):
+        return _entry(error.status, error.reason, error=type(error).__name__)
+    return _entry("failed", f"{type(error).__name__}: {error}", error=type(error).__name__)
+
+
+def _write_report(out: Path, report: Report) -> None:
+    with open(out / REPORT_NAME, "w") as fp:
+        json.dump(report, fp, indent=1, sort_keys=True)
+
+
+def _summary(report: Report) -> str:
+    counts: Dict[str, int] = {}
+    for entry in report.values():
+        counts[str(entry["status"])] = counts.get(str(entry["status"]), 0) + 1
+    return ", ".join(f"{n} {status}" for status, n in sorted(counts.items())) or "nothing to do"
+
+
+def vectorize(src: List[str], out: str) -> Report:
+    """DeepCAD ``cad_json`` files -> ``OUT/<id>.npy`` (int64 (N, 17), unpadded, as json2vec).
+
+    SRC: json files or folders (searched recursively for ``*.json``). Models beyond DeepCAD's
+    limits are ``rejected``, unconvertible ones ``failed``; both with their reason in the report.
+    """
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = find_sources(src, (".json",))
+    report: Report = {}
+    written: Dict[str, str] = {}
+    for path in _progress(paths, len(paths), "vectorize"):
+        data_id = deepcad_id(path)
+        name = id_file_name(data_id)
+        if name in written:
+            report[str(path)] = _entry("failed", f"file name {name}.npy already written for {written[name]}")
+            continue
+        try:
+            vec = read_cad_json(path).normalized().quantized().to_vector()
+        except Exception as error:  # noqa: BLE001 - one bad model never stops the batch
+            report[data_id] = _error_entry(error)
+            continue
+        np.save(out_dir / f"{name}.npy", vec)
+        written[name] = str(path)
+        report[data_id] = _entry("ok", rows=len(vec))
+    _write_report(out_dir, report)
+    print(f"vectorize: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
+    return report
+
+
+def read_program(path: str) -> ProgramGeom:
+    """A build source as geometry: json (normalized, unquantized, DeepCAD's json2pc path) or a
+    vector (.npy, or a cad_vec .h5; DeepCAD's vec2CADsolid path)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".json":
+        return read_cad_json(path).normalized().to_geometry()
+    if suffix == ".h5":
+        vec = read_cad_vec(path)
+    elif suffix == ".npy":
+        try:
+            vec = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise MalformedSource(f"cannot read as .npy: {exc}", source=path) from exc
+    else:
+        raise MalformedSource(f"unknown source type {suffix!r} (expected {', '.join(BUILD_SUFFIXES)})", source=path)
+    return CADSequence.from_vector(vec, source=path).to_geometry()
+
+
+def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 0, seed: int = 0,
+          workers: int = 2, timeout: float = 60.0) -> Report:
+    """Solids from DeepCAD json (unquantized), .npy or .h5 vectors -> ``OUT/<id>.<format>``.
+
+    FORMAT: comma-separated step, stl, ply (meshes of the fine tessellation; empty for none).
+    POINTS: surface samples per model on the evaluation protocol's tessellation, written as
+    ``OUT/<id>_points.ply`` (0 for none), reproducible for a given SEED. Each model is built in a
+    worker process with a TIMEOUT in seconds. A model that builds, but not into one valid solid,
+    is exported anyway (as DeepCAD's evaluation samples it) with status ``invalid``.
+    """
+    from cadrecon.cad.mesh import BuildJob
+    from cadrecon.cad.pointcloud import write_point_cloud
+    from cadrecon.cad.pool import WorkerPool
+
+    formats = tuple(f.strip().lower() for f in format.split(",") if f.strip())
+    if points < 0:
+        raise ValueError(f"points must be >= 0, got {points}")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    job = BuildJob(n_points=points, seed=seed, formats=formats, out_dir=str(out_dir), require_valid=False,
+                   convert=read_program)
+
+    report: Report = {}
+    tasks: List[Tuple[str, str]] = []
+    for path in find_sources(src, BUILD_SUFFIXES):
+        data_id = deepcad_id(path)
+        if any(name == id_file_name(data_id) for name, _ in tasks):
+            report[str(path)] = _entry("failed", f"output name {id_file_name(data_id)} already taken by another source")
+            continue
+        tasks.append((id_file_name(data_id), str(path)))
+    ids = {name: deepcad_id(path) for name, path in tasks}
+
+    with WorkerPool(workers=workers, timeout_s=timeout) as pool:
+        for result in _progress(pool.imap_unordered(job, tasks), len(tasks), "build"):
+            name = tasks[result.index][0]
+            if not result.ok:
+                report[ids[name]] = _entry(result.status, result.reason)
+                continue
+            summary = result.value
+            files = list(summary.files)
+            if summary.points is not None:
+                points_path = out_dir / f"{name}{POINTS_SUFFIX}"
+                write_point_cloud(points_path, summary.points)
+                files.append(str(points_path))
+            report[ids[name]] = _entry("ok" if summary.reason is None else "invalid", summary.reason,
+                                       n_solids=summary.n_solids, valid=summary.valid, files=files)
+    _write_report(out_dir, report)
+    print(f"build: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
+    return report
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add this group's commands to ``cadrecon cad``."""
+    parser = subparsers.add_parser("vectorize", help="DeepCAD json -> OUT/<id>.npy (+ OUT/report.json)",
+                                   description=vectorize.__doc__)
+    parser.add_argument("src", nargs="+", help="cad_json files or folders (searched recursively for *.json)")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.set_defaults(run=vectorize)
+
+    parser = subparsers.add_parser("build", help="json (unquantized) | npy | h5 -> STEP/STL/PLY solids",
+                                   description=build.__doc__)
+    parser.add_argument("src", nargs="+", help="json/npy/h5 files or folders (searched recursively)")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("--format", default="step,stl,ply", help="comma-separated step, stl, ply (default: %(default)s)")
+    parser.add_argument("--points", type=int, default=0, help="surface samples per model (default: none)")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=60.0, help="seconds per model (default: %(default)s)")
+    parser.set_defaults(run=build)
