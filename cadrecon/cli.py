@@ -20,6 +20,14 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 # group -> (module exposing register(subparsers), one-line summary)
 TOOL_GROUPS: Dict[str, tuple[str, str]] = {
     "cad": ("cadrecon.cad.commands", "CAD programs: vectorize DeepCAD json, build solids, synthesize, statistics"),
+    "data": ("cadrecon.data.commands", "benchmark shards: build, merge manifests"),
+    "eval": ("cadrecon.eval.commands", "DeepCAD-protocol evaluation of result folders"),
+}
+
+
+# single commands with their own parser: name -> (module exposing main(argv), summary)
+LEAF_COMMANDS: Dict[str, tuple[str, str]] = {
+    "quickstart": ("cadrecon.quickstart", "the main job on the embedded synthetic benchmark, end to end"),
 }
 
 
@@ -27,7 +35,7 @@ def _usage() -> str:
     lines = ["usage: cadrecon COMMAND [ARGS] (cadrecon COMMAND --help for details)", "", "commands:"]
     lines += [f"  {c:<12} train/evaluate through LightningCLI: -c CONFIG [--section.key=value ...]"
               for c in LIGHTNING_COMMANDS]
-    lines += [f"  {group:<12} {summary}" for group, (_, summary) in TOOL_GROUPS.items()]
+    lines += [f"  {group:<12} {summary}" for group, (_, summary) in {**TOOL_GROUPS, **LEAF_COMMANDS}.items()]
     return "\n".join(lines)
 
 
@@ -57,6 +65,9 @@ def main(argv: Optional[List[str]] = None) -> None:
         from cadrecon.train import run_lightning_cli
 
         run_lightning_cli(argv)
+        return
+    if command in LEAF_COMMANDS:
+        importlib.import_module(LEAF_COMMANDS[command][0]).main(rest)
         return
     if command not in TOOL_GROUPS:
         print(f"cadrecon: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import random
+import sys
 from typing import Any, Dict, List
 
 import numpy as np
@@ -55,13 +56,17 @@ class CadReconCLI(LightningCLI):
         })
 
 
-def run_lightning_cli(argv: List[str]) -> None:
+def run_lightning_cli(argv: List[str], run: bool = True) -> CadReconCLI:
+    """Parse ``argv`` (``fit -c X.yaml ...``, or without the sub-command when ``run`` is False)
+    and run it; returns the CLI with its model, datamodule and trainer."""
     # wandb stays offline unless the user configured it (WANDB_MODE / WANDB_API_KEY).
     os.environ.setdefault("WANDB_MODE", "offline")
-    CadReconCLI(
+    return CadReconCLI(
         CadReconModule,
         ShardDataModule,
-        args=argv,
+        # None when called as the console script: LightningCLI then reads sys.argv itself
+        args=None if argv == sys.argv[1:] else argv,
+        run=run,
         seed_everything_default=0,
         save_config_kwargs={"overwrite": True},
     )

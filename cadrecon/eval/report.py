@@ -1,0 +1,156 @@
+"""Evaluation reports: tables of metrics and a gallery of reconstructions, as Markdown and as one
+self-contained HTML file (images embedded), so a report can be mailed or archived as it is."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+# How each metric key is shown: label, scale, decimals. CDs are shown x10^3, as papers report them.
+METRIC_FORMATS = {
+    "acc_cmd": ("ACC cmd ↑", 100.0, 2),
+    "acc_param": ("ACC param ↑", 100.0, 2),
+    "cd_mean": ("Mean CD ×10³ ↓", 1e3, 3),
+    "cd_trimmed_mean": ("Trimmed CD ×10³ ↓", 1e3, 3),
+    "cd_median": ("Med CD ×10³ ↓", 1e3, 3),
+    "invalid_ratio": ("IR % ↓", 100.0, 2),
+    "acc_line": ("Line", 100.0, 2),
+    "acc_arc": ("Arc", 100.0, 2),
+    "acc_circle": ("Circle", 100.0, 2),
+    "acc_ext_plane": ("Ext-Plane", 100.0, 2),
+    "acc_ext_trans": ("Ext-Trans", 100.0, 2),
+    "acc_ext_extent": ("Ext-Extent", 100.0, 2),
+}
+
+
+def format_metric(key: str, value: Optional[float]) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    _, scale, decimals = METRIC_FORMATS.get(key, (key, 1.0, 4))
+    return f"{value * scale:.{decimals}f}"
+
+
+@dataclass
+class Table:
+    """Rows of metrics (row name -> {metric key: value}) under a caption."""
+
+    title: str
+    rows: Dict[str, Dict[str, Optional[float]]]
+    columns: Sequence[str]
+    note: str = ""
+
+
+@dataclass
+class GalleryItem:
+    """One reconstruction: the input views (with their aggregator weights) and renders."""
+
+    title: str
+    views: List[np.ndarray]  # (H, W, 3) uint8 each
+    view_captions: List[str]
+    prediction: Optional[np.ndarray]  # (H, W, 3) uint8 render of the predicted solid, None if invalid
+    ground_truth: np.ndarray  # (H, W, 3) uint8 render of the GT solid
+    caption: str = ""
+
+
+@dataclass
+class Report:
+    title: str
+    intro: str = ""
+    tables: List[Table] = field(default_factory=list)
+    gallery: List[GalleryItem] = field(default_factory=list)
+    appendix: Dict[str, str] = field(default_factory=dict)  # heading -> preformatted text
+
+
+def _png_bytes(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _markdown_table(table: Table) -> List[str]:
+    header = [METRIC_FORMATS.get(c, (c,))[0] for c in table.columns]
+    lines = [f"### {table.title}", "", "| | " + " | ".join(header) + " |",
+             "|---|" + "---|" * len(header)]
+    for name, values in table.rows.items():
+        lines.append(f"| {name} | " + " | ".join(format_metric(c, values.get(c)) for c in table.columns) + " |")
+    if table.note:
+        lines += ["", table.note]
+    return lines + [""]
+
+
+def write_report(report: Report, out: str | Path) -> Dict[str, Path]:
+    """Write ``report.md`` (images beside it in ``images/``) and a self-contained ``report.html``."""
+    out = Path(out)
+    images_dir = out / "images"
+    images_dir.mkdir(parents=True, exist_ok=True)
+
+    md = [f"# {report.title}", "", report.intro, ""]
+    for table in report.tables:
+        md += _markdown_table(table)
+
+    body = [f"<h1>{html.escape(report.title)}</h1>", f"<p>{html.escape(report.intro)}</p>"]
+    for table in report.tables:
+        cells = "".join(f"<th>{html.escape(METRIC_FORMATS.get(c, (c,))[0])}</th>" for c in table.columns)
+        rows = "".join(
+            f"<tr><th>{html.escape(name)}</th>"
+            + "".join(f"<td>{format_metric(c, values.get(c))}</td>" for c in table.columns) + "</tr>"
+            for name, values in table.rows.items())
+        body.append(f"<h2>{html.escape(table.title)}</h2><table><tr><th></th>{cells}</tr>{rows}</table>")
+        if table.note:
+            body.append(f"<p class='note'>{html.escape(table.note)}</p>")
+
+    if report.gallery:
+        md += ["## Reconstructions", ""]
+        body.append("<h2>Reconstructions</h2>")
+    for index, item in enumerate(report.gallery):
+        def save(image: np.ndarray, name: str) -> tuple[str, str]:
+            data = _png_bytes(image)
+            (images_dir / name).write_bytes(data)
+            return f"images/{name}", "data:image/png;base64," + base64.b64encode(data).decode()
+
+        md += [f"### {item.title}", "", item.caption, ""]
+        figures = []
+        for v, (view, caption) in enumerate(zip(item.views, item.view_captions)):
+            rel, uri = save(view, f"{index:02d}_view{v}.png")
+            md.append(f"![{caption}]({rel})")
+            figures.append((uri, caption))
+        for label, image in (("prediction", item.prediction), ("ground truth", item.ground_truth)):
+            if image is None:
+                md.append(f"*{label}: invalid program, no solid*")
+                figures.append((None, f"{label}: invalid"))
+                continue
+            rel, uri = save(image, f"{index:02d}_{label.replace(' ', '_')}.png")
+            md.append(f"![{label}]({rel})")
+            figures.append((uri, label))
+        md.append("")
+        cells = "".join(
+            f"<figure>{f'<img src={uri!r}>' if uri else '<div class=missing>no solid</div>'}"
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>" for uri, caption in figures)
+        body.append(f"<h3>{html.escape(item.title)}</h3><p>{html.escape(item.caption)}</p>"
+                    f"<div class='row'>{cells}</div>")
+
+    for heading, text in report.appendix.items():
+        md += [f"## {heading}", "", "```", text.rstrip(), "```", ""]
+        body.append(f"<h2>{html.escape(heading)}</h2><pre>{html.escape(text)}</pre>")
+
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 10px;"
+             "text-align:right}th:first-child{text-align:left}.row{display:flex;flex-wrap:wrap;gap:8px}"
+             "figure{margin:0;text-align:center;font-size:12px}img{width:128px;height:128px;"
+             "border:1px solid #ddd}.missing{width:128px;height:128px;background:#fee;line-height:128px}"
+             "pre{background:#f6f6f6;padding:8px;overflow:auto;font-size:12px}.note{color:#555}")
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(report.title)}</title>"
+            f"<style>{style}</style></head><body>{''.join(body)}</body></html>")
+    paths = {"md": out / "report.md", "html": out / "report.html"}
+    paths["md"].write_text("\n".join(md), encoding="utf-8")
+    paths["html"].write_text(page, encoding="utf-8")
+    return paths

@@ -1,0 +1,181 @@
+"""``cadrecon quickstart``: the whole pipeline on the embedded synthetic benchmark, on one CPU.
+
+1. synthesize programs and build posed multi-view shards (``cadrecon data build --source synth``)
+2. train ``configs/quickstart.yaml`` (``cadrecon fit``)
+3. test the best checkpoint (ACC_cmd, ACC_param, Chamfer distance, invalid rate; GAD views)
+4. score the baseline that always predicts the training set's most common program
+5. write ``metrics.json`` and ``report.md`` / ``report.html`` with a few reconstructions
+
+Every step is resumable: rerunning the command reuses finished shards and a finished model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
+REPORTED = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio")
+
+log = logging.getLogger("cadrecon.quickstart")
+
+
+def _step(index: int, total: int, text: str) -> None:
+    print(f"\n[{index}/{total}] {text}", file=sys.stderr, flush=True)
+
+
+def most_common_program(shards: Path) -> np.ndarray:
+    """The training split's most frequent program (the baseline's constant prediction)."""
+    from cadrecon.data.reading import decode_sample, iter_tar_samples, split_shards
+
+    counts: Counter = Counter()
+    first: Dict[bytes, np.ndarray] = {}
+    for shard in split_shards(shards, "train"):
+        for raw in iter_tar_samples(shard):
+            vec = decode_sample(raw, frames=[]).cad
+            key = vec.astype(np.int16).tobytes()
+            counts[key] += 1
+            first.setdefault(key, vec)
+    if not counts:
+        raise ValueError(f"no training samples in {shards}")
+    return first[counts.most_common(1)[0][0]]
+
+
+def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed: int) -> Dict[str, Any]:
+    """Metrics of predicting ``program`` for every test sample, by the same protocol as the model."""
+    import torch
+
+    from cadrecon.data.batch import pad_program
+    from cadrecon.data.reading import decode_sample, iter_tar_samples, split_shards
+    from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
+
+    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed)
+    try:
+        for shard in split_shards(shards, "test"):
+            for raw in iter_tar_samples(shard):
+                sample = decode_sample(raw, frames=[])
+                metrics.update([program], torch.from_numpy(pad_program(sample.cad))[None],
+                               points=torch.from_numpy(sample.points)[None], ids=[sample.id])
+        values = metrics.compute_flat()
+    finally:
+        metrics.close()
+    return {k: finite_or_none(float(v)) for k, v in values.items()}
+
+
+def gallery(cli, shards: Path, n_items: int) -> List[Any]:
+    """Predictions for the first test samples, rendered beside their input views."""
+    from cadrecon.data.reading import decode_sample, iter_tar_samples, split_shards
+    from cadrecon.eval.report import GalleryItem
+    from cadrecon.eval.visualize import render_program
+
+    predictions = cli.trainer.predict(cli.model, datamodule=cli.datamodule, ckpt_path="best")
+    by_id = {}
+    for batch in predictions:
+        for i, sample_id in enumerate(batch["id"]):
+            by_id[sample_id] = (batch["programs"][i], batch["view_index"][i].tolist(),
+                                batch["view_weights"][i].tolist())
+    items = []
+    for shard in split_shards(shards, "test"):
+        for raw in iter_tar_samples(shard):
+            if len(items) == n_items:
+                return items
+            sample = decode_sample(raw)
+            if sample.id not in by_id:
+                continue
+            program, views, weights = by_id[sample.id]
+            views = [v for v in views if v >= 0]
+            # both solids from the first input camera, so any misalignment is visible
+            camera = (sample.intrinsics[views[0]], sample.extrinsics[views[0]])
+            size = sample.images.shape[1:3]
+            items.append(GalleryItem(
+                title=sample.id,
+                views=[sample.images[v] for v in views],
+                view_captions=[f"frame {v}, w={w:.2f}" for v, w in zip(views, weights)],
+                prediction=render_program(program, *camera, size),
+                ground_truth=render_program(sample.cad, *camera, size),
+                caption=f"{len(program)} predicted rows vs {len(sample.cad)} in the GT program"))
+    return items
+
+
+def quickstart(out: str = "runs/quickstart", models: int = 600, seed: int = 0, config: Optional[str] = None,
+               workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6) -> Dict[str, Any]:
+    """Run the five steps; returns the content of ``metrics.json``."""
+    from cadrecon.cli import run_group
+    from cadrecon.eval.report import Report, Table, write_report
+    from cadrecon.train import run_lightning_cli
+
+    out = Path(out)
+    config_path = Path(config) if config else DEFAULT_CONFIG
+    if not config_path.is_file():
+        raise FileNotFoundError(f"quickstart config not found: {config_path} (pass --config)")
+    shards, train_dir = out / "shards", out / "train"
+    started = time.time()
+
+    _step(1, 5, f"synthesizing {models} programs and rendering 36 posed views each -> {shards}")
+    run_group("data", ["build", "--source", "synth", "-n", str(models), "--seed", str(seed),
+                       "--preset", "quickstart", "--views", "36", "--size", "112",
+                       "--workers", str(workers), "-o", str(shards)])
+
+    _step(2, 5, f"training {config_path.name} -> {train_dir}")
+    overrides = [f"--data.root={shards}", f"--trainer.default_root_dir={train_dir}",
+                 f"--trainer.logger.init_args.save_dir={train_dir}", f"--seed_everything={seed}"]
+    if max_steps is not None:
+        overrides.append(f"--trainer.max_steps={max_steps}")
+    last = train_dir / "checkpoints" / "last.ckpt"
+    cli = run_lightning_cli(["-c", str(config_path), *overrides], run=False)
+    if last.is_file():
+        print(f"resuming from {last}", file=sys.stderr)
+    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=str(last) if last.is_file() else None)
+
+    _step(3, 5, "testing the best checkpoint on the test split (8 views chosen by GAD)")
+    tested = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path="best")[0]
+    model_metrics = {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()}
+
+    _step(4, 5, "scoring the baseline: the training set's most common program for every test model")
+    baseline = score_constant_program(shards, most_common_program(shards), workers, seed)
+
+    _step(5, 5, f"writing {out / 'metrics.json'} and the report")
+    result = {"model": {k: model_metrics.get(k) for k in REPORTED},
+              "baseline": {k: baseline.get(k) for k in REPORTED},
+              "details": {"model": model_metrics, "baseline": baseline,
+                          "models": models, "seed": seed, "config": str(config_path),
+                          "wall_s": round(time.time() - started, 1)}}
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    manifest = json.loads((shards / "manifest.json").read_text())
+    report = Report(
+        title="cadrecon quickstart: synthetic benchmark",
+        intro=(f"{sum(manifest['counts'].values())} synthetic models (seed {seed}), 36 posed 112 px views "
+               f"each; a toy-size VGGT-CAD trained from scratch on one CPU ({config_path.name}). "
+               "These numbers measure the pipeline on toy data, not the paper's setting."),
+        tables=[Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
+                                     "Most common training program": result["details"]["baseline"]},
+                      columns=REPORTED)],
+        gallery=gallery(cli, shards, gallery_items),
+        appendix={"Configuration": config_path.read_text()})
+    paths = write_report(report, out)
+    print(json.dumps({k: result[k] for k in ("model", "baseline")}, indent=2))
+    print(f"report: {paths['html']}  ({result['details']['wall_s']} s)", file=sys.stderr)
+    return result
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    parser = argparse.ArgumentParser(prog="cadrecon quickstart", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/quickstart", help="output folder (default: runs/quickstart)")
+    parser.add_argument("--models", type=int, default=600, help="synthetic models to build")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--config", default=None, help=f"training config (default: {DEFAULT_CONFIG})")
+    parser.add_argument("--workers", type=int, default=2, help="processes for building and scoring solids")
+    parser.add_argument("--max-steps", type=int, default=None, help="override the config's training steps")
+    options = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    quickstart(options.out, options.models, options.seed, options.config, options.workers, options.max_steps)

@@ -1,0 +1,69 @@
+# The CPU quickstart: the paper's architecture at toy size, trained from scratch on the
+# synthetic benchmark (`cadrecon quickstart` builds it). Same code path as configs/full.yaml;
+# only sizes differ: a 2-layer VGGT-style backbone (64 wide, conv patch embed, no pretrained
+# weights, so fine-tuned fully rather than with LoRA), 112 px views, a small decoder.
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 1500
+  max_epochs: -1
+  val_check_interval: 1.0
+  check_val_every_n_epoch: 5
+  gradient_clip_val: 1.0
+  log_every_n_steps: 20
+  num_sanity_val_steps: 0
+  enable_model_summary: false
+  default_root_dir: runs/quickstart/train
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs/quickstart/train
+        name: csv
+model:
+  backbone: vggt
+  backbone_kwargs:
+    img_size: 112
+    patch_embed: conv
+    embed_dim: 64
+    depth: 2
+    num_heads: 4
+    gradient_checkpointing: false
+  finetune: full
+  camera_input: true
+  camera_decoder: true
+  camera_encoder_kwargs:
+    depth: 1
+    num_heads: 4
+  camera_decoder_kwargs:
+    hidden_dim: 64
+  aggregator: attention
+  aggregator_kwargs:
+    channels: [64]
+  latent_dim: 128
+  decoder_kwargs:
+    d_model: 128
+    num_layers: 2
+    num_heads: 4
+    dim_feedforward: 256
+    dropout: 0.0
+  losses:
+    - {name: cad, weight: 1.0, init_args: {args_weight: 2.0}}
+    - {name: camera, weight: 1.0}
+  lr: 0.001
+  scheduler: cosine
+  warmup_steps: 50
+  constrained_decoding: true
+  beam_size: 4
+  eval_geometry: true
+  eval_workers: 2
+data:
+  root: runs/quickstart/shards
+  batch_size: 16
+  num_workers: 1
+  image_size: 112
+  train_views: [2, 8]
+  eval_views: 8
+  selection: gad
+  use_cameras: true
