@@ -123,6 +123,39 @@ def read_program(path: str) -> ProgramGeom:
     return CADSequence.from_vector(vec, source=path).to_geometry()
 
 
+def export_formats(text: str) -> Tuple[str, ...]:
+    """``"step,stl"`` -> ("step", "stl"); ValueError naming an unknown format."""
+    from cadrecon.cad.mesh import WRITERS
+
+    formats = tuple(f.strip().lower() for f in text.split(",") if f.strip())
+    unknown = [f for f in formats if f not in WRITERS]
+    if unknown:
+        raise ValueError(f"unknown export format(s) {', '.join(unknown)}; known: {', '.join(WRITERS)}")
+    return formats
+
+
+def _cli_type(convert, what: str):
+    """An argparse ``type`` that turns a ValueError into a usage error."""
+    def parse(text: str):
+        try:
+            return convert(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{what}: {exc}") from exc
+    return parse
+
+
+def _checked_formats(text: str) -> str:
+    export_formats(text)
+    return text
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise ValueError(f"{value} < 0")
+    return value
+
+
 def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 0, seed: int = 0,
           workers: int = 2, timeout: float = 60.0) -> Report:
     """Solids from DeepCAD json (unquantized), .npy or .h5 vectors -> ``OUT/<id>.<format>``.
@@ -137,7 +170,7 @@ def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 
     from cadrecon.cad.pointcloud import write_point_cloud
     from cadrecon.cad.pool import WorkerPool
 
-    formats = tuple(f.strip().lower() for f in format.split(",") if f.strip())
+    formats = export_formats(format)
     if points < 0:
         raise ValueError(f"points must be >= 0, got {points}")
     out_dir = Path(out)
@@ -146,14 +179,16 @@ def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 
                    convert=read_program)
 
     report: Report = {}
-    tasks: List[Tuple[str, str]] = []
+    tasks: List[Tuple[str, str]] = []  # (output name, source path)
+    ids: Dict[str, str] = {}  # output name -> DeepCAD id
     for path in find_sources(src, BUILD_SUFFIXES):
         data_id = deepcad_id(path)
-        if any(name == id_file_name(data_id) for name, _ in tasks):
-            report[str(path)] = _entry("failed", f"output name {id_file_name(data_id)} already taken by another source")
+        name = id_file_name(data_id)
+        if name in ids:
+            report[str(path)] = _entry("failed", f"output name {name} already taken by another source")
             continue
-        tasks.append((id_file_name(data_id), str(path)))
-    ids = {name: deepcad_id(path) for name, path in tasks}
+        ids[name] = data_id
+        tasks.append((name, str(path)))
 
     with WorkerPool(workers=workers, timeout_s=timeout) as pool:
         for result in _progress(pool.imap_unordered(job, tasks), len(tasks), "build"):
@@ -186,8 +221,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=build.__doc__)
     parser.add_argument("src", nargs="+", help="json/npy/h5 files or folders (searched recursively)")
     parser.add_argument("-o", "--out", required=True, help="output folder")
-    parser.add_argument("--format", default="step,stl,ply", help="comma-separated step, stl, ply (default: %(default)s)")
-    parser.add_argument("--points", type=int, default=0, help="surface samples per model (default: none)")
+    # Checked when parsed (a usage error), passed on as the text build() takes.
+    parser.add_argument("--format", default="step,stl,ply", type=_cli_type(_checked_formats, "format"),
+                        help="comma-separated step, stl, ply (default: %(default)s)")
+    parser.add_argument("--points", type=_cli_type(_non_negative, "points"), default=0,
+                        help="surface samples per model (default: none)")
     parser.add_argument("--seed", type=int, default=0, help="sampling seed (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per model (default: %(default)s)")

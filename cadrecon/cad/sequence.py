@@ -48,8 +48,8 @@ def program_rows(vec) -> np.ndarray:
         finite = np.isfinite(array)
         if not finite.all():
             raise InvalidVector("non-finite entry", int(np.argwhere(~finite)[0, 0]))
-        if (np.abs(array) >= _MAX_ABS_ENTRY).any() or (array != np.round(array)).any():
-            bad = (np.abs(array) >= _MAX_ABS_ENTRY) | (array != np.round(array))
+        bad = (np.abs(array) >= _MAX_ABS_ENTRY) | (array != np.round(array))
+        if bad.any():
             raise InvalidVector("entry is not an integer code", int(np.argwhere(bad)[0, 0]))
     rows = array.astype(np.int64)  # always a copy: decoding never aliases the caller's array
     commands = rows[:, 0]
