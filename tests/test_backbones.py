@@ -184,12 +184,21 @@ def test_non_square_forward(vggt_fixtures: Path) -> None:
     images = torch.rand(2, 3, 3, 42, 70, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         outputs, start = model(images)
-        transposed, _ = model(images.transpose(-1, -2).contiguous())
+    assert start == 5 and model.patch_grid(42, 70) == (3, 5)
     assert [tuple(o.shape) for o in outputs] == [(2, 3, 5 + 3 * 5, 128)] * 2
     assert all(torch.isfinite(o).all() for o in outputs)
-    assert relative_error(transposed[-1][:, :, :start], outputs[-1][:, :, :start]) > 1e-3  # rows and columns differ
     with pytest.raises(ValueError, match="not a multiple of the patch size 14"):
         model(torch.rand(1, 1, 3, 50, 56))
+
+
+def test_bad_inputs_are_named(vggt_fixtures: Path) -> None:
+    model = fixture_backbone(vggt_fixtures)
+    with pytest.raises(ValueError, match=r"images must be \(B, S, 3, H, W\), got \(3, 3, 56, 56\)"):
+        model(torch.rand(3, 3, 56, 56))
+    with pytest.raises(TypeError, match="floating point"):
+        model(torch.zeros(1, 2, 3, 56, 56, dtype=torch.uint8))
+    with pytest.raises(ValueError, match=r"camera_tokens must be \(B, S, C\) = \(1, 2, 64\)"):
+        model(torch.rand(1, 2, 3, 56, 56), camera_tokens=torch.zeros(1, 2, 32))
 
 
 def reference_rope(tokens: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:

@@ -93,7 +93,9 @@ def download_hub_checkpoint(repo_id: str, timeout: float = 10.0, cache_dir: str 
     try:
         import huggingface_hub
     except ImportError as error:
-        raise CheckpointDownloadError(f"hub id {repo_id!r} needs huggingface_hub (pip install huggingface_hub); or {hint}") from error
+        raise CheckpointDownloadError(
+            f"hub id {repo_id!r} needs huggingface_hub (pip install huggingface_hub); or {hint}"
+        ) from error
     cached = huggingface_hub.try_to_load_from_cache(repo_id, HUB_FILENAME, cache_dir=cache_dir)
     if isinstance(cached, str):
         return Path(cached)

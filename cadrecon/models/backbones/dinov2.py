@@ -128,10 +128,11 @@ class DinoVisionTransformer(nn.Module):
         patch_pos = pos[:, 1:].reshape(1, side, side, -1).permute(0, 3, 1, 2)  # (1, C, side, side)
         if self.interpolate_offset:
             # DINOv2's older scheme: a scale factor nudged by the offset instead of the target size.
-            scale = ((grid_h + self.interpolate_offset) / side, (grid_w + self.interpolate_offset) / side)
-            patch_pos = F.interpolate(patch_pos, scale_factor=scale, mode="bicubic", antialias=self.interpolate_antialias)
+            offset = self.interpolate_offset
+            target = {"scale_factor": ((grid_h + offset) / side, (grid_w + offset) / side)}
         else:
-            patch_pos = F.interpolate(patch_pos, size=(grid_h, grid_w), mode="bicubic", antialias=self.interpolate_antialias)
+            target = {"size": (grid_h, grid_w)}
+        patch_pos = F.interpolate(patch_pos, mode="bicubic", antialias=self.interpolate_antialias, **target)
         patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, grid_h * grid_w, -1)
         return torch.cat([pos[:, :1], patch_pos], dim=1).to(self.pos_embed.dtype)
 

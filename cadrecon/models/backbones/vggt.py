@@ -191,7 +191,9 @@ class VGGTBackbone(nn.Module):
             return None
         layers = tuple(int(layer) for layer in layers)
         if not layers or any(not -self.depth <= layer < self.depth for layer in layers):
-            raise ValueError(f"output_layers must be a non-empty list of indices in [-{self.depth}, {self.depth}), got {layers}")
+            raise ValueError(
+                f"output_layers must be a non-empty list of indices in [-{self.depth}, {self.depth}), got {layers}"
+            )
         return tuple(layer % self.depth for layer in layers)
 
     def patch_grid(self, height: int, width: int) -> tuple[int, int]:
@@ -207,20 +209,28 @@ class VGGTBackbone(nn.Module):
     def forward(
         self, images: torch.Tensor, camera_tokens: torch.Tensor | None = None
     ) -> tuple[list[torch.Tensor], int]:
-        """images (B, S, 3, H, W) RGB in [0, 1], camera_tokens (B, S, C) or None (VGGT's own).
+        """images (B, S, 3, H, W) float RGB in [0, 1], camera_tokens (B, S, C) or None (VGGT's own).
 
-        Returns (per-layer outputs, each (B, S, P, output_dim), patch_start_idx).
+        Returns (per-layer outputs, each (B, S, P, output_dim), patch_start_idx). With
+        ``camera_tokens`` given, the learned ``camera_token`` takes no part and gets no gradient
+        (freeze it when training with DDP without ``find_unused_parameters``).
         """
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, S, 3, H, W), got {tuple(images.shape)}")
+        if not images.is_floating_point():
+            raise TypeError(f"images must be floating point RGB in [0, 1], got {images.dtype}")
         batch, frames, _, height, width = images.shape
         grid_h, grid_w = self.patch_grid(height, width)
         dim = self.embed_dim
         if camera_tokens is None:
             camera_tokens = self.default_camera_tokens(batch, frames)
         elif camera_tokens.shape != (batch, frames, dim):
-            raise ValueError(f"camera_tokens must be (B, S, C) = {(batch, frames, dim)}, got {tuple(camera_tokens.shape)}")
+            raise ValueError(
+                f"camera_tokens must be (B, S, C) = {(batch, frames, dim)}, got {tuple(camera_tokens.shape)}"
+            )
 
+        # Constants, not buffers: outside the state dict like VGGT's non-persistent buffers, and
+        # nothing is left to materialise when the backbone was built on the meta device.
         stats_dtype = torch.promote_types(images.dtype, torch.float32)
         mean = torch.tensor(IMAGENET_MEAN, device=images.device, dtype=stats_dtype).view(1, 1, 3, 1, 1)
         std = torch.tensor(IMAGENET_STD, device=images.device, dtype=stats_dtype).view(1, 1, 3, 1, 1)
@@ -235,8 +245,12 @@ class VGGTBackbone(nn.Module):
         if self.rope is not None:
             positions = grid_positions(grid_h, grid_w, self.patch_start_idx, device=images.device)
             rope = self.rope(positions, dim // self.num_heads)  # (P, head_dim)
+        # Frame attention: one sequence per image; global: one per batch element, all its frames'
+        # tokens in a row, each frame with the same (y, x) positions (there is no frame embedding).
         sequence_shape = {"frame": (batch * frames, num_tokens, dim), "global": (batch, frames * num_tokens, dim)}
-        sequence_rope = {"frame": rope, "global": rope.repeat(frames) if rope is not None else None}
+        sequence_rope = {"frame": rope}
+        if "global" in self.aa_order:
+            sequence_rope["global"] = rope.repeat(frames) if rope is not None else None
         checkpointed = self.gradient_checkpointing and self.training
         wanted = range(self.depth) if self.output_layers is None else self.output_layers
 
@@ -247,7 +261,8 @@ class VGGTBackbone(nn.Module):
             for kind in self.aa_order:
                 blocks = getattr(self, f"{kind}_blocks")
                 for index in step:
-                    tokens = run_block(blocks[index], tokens.view(sequence_shape[kind]), sequence_rope[kind], checkpointed)
+                    sequences = tokens.view(sequence_shape[kind])
+                    tokens = run_block(blocks[index], sequences, sequence_rope[kind], checkpointed)
                     kind_outputs.setdefault(kind, []).append(tokens.view(batch, frames, num_tokens, dim))
             for offset, layer in enumerate(step):
                 if layer in wanted:
