@@ -6,7 +6,8 @@
 * ``vector -> geometry``: ``from_vector`` + ``to_geometry`` (DeepCAD's ``vec2CADsolid`` before OCCT).
 
 Every pass covers all fixture files (rejected/failed ones included: a batch pays for them too);
-the rate is the median over ``--repeats`` passes.
+the rate is the median over ``--repeats`` passes, from this process's CPU time (the 2-core machine
+is shared, so wall-clock rates under load understate it; they are reported beside).
 
     python benchmarks/bench_vectorize.py [--repeats 30] [--out benchmarks/results/vectorize.md]
 """
@@ -36,14 +37,15 @@ from cadrecon.cad.sequence import CADSequence  # noqa: E402
 FIXTURES = ROOT.parent / "shared" / "fixtures" / "deepcad"
 
 
-def rate(run_once: Callable[[], int], repeats: int) -> tuple[float, int]:
-    """Median programs/s over ``repeats`` passes, and the programs per pass."""
-    rates, count = [], 0
+def rate(run_once: Callable[[], int], repeats: int) -> tuple[float, float]:
+    """Median programs/s over ``repeats`` passes: (per CPU second, per wall-clock second)."""
+    cpu_rates, wall_rates = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        cpu, wall = time.process_time(), time.perf_counter()
         count = run_once()
-        rates.append(count / (time.perf_counter() - start))
-    return statistics.median(rates), count
+        cpu_rates.append(count / (time.process_time() - cpu))
+        wall_rates.append(count / (time.perf_counter() - wall))
+    return statistics.median(cpu_rates), statistics.median(wall_rates)
 
 
 def main(argv: List[str] | None = None) -> None:
@@ -94,10 +96,10 @@ def main(argv: List[str] | None = None) -> None:
         f"DeepCAD fixtures: {len(paths)} cad_json files ({len(vectors)} convert, mean {rows:.1f} rows); "
         "one process, median of the passes.",
         "",
-        "| step | programs/s | ms/program |",
-        "|---|---:|---:|",
+        "| step | programs/s (CPU time) | ms/program (CPU) | programs/s (wall clock) |",
+        "|---|---:|---:|---:|",
     ]
-    lines += [f"| {name} | {r:.0f} | {1000 / r:.2f} |" for name, r, _ in results]
+    lines += [f"| {name} | {cpu:.0f} | {1000 / cpu:.2f} | {wall:.0f} |" for name, cpu, wall in results]
     text = "\n".join(lines) + "\n"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
