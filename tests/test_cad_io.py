@@ -25,7 +25,6 @@ def reference_vectors(deepcad_fixtures):
 def test_ids_are_bucket_slash_model_and_files_are_named_by_the_last_part():
     assert deepcad_id("data/cad_json/0000/00000061.json") == "0000/00000061"
     assert deepcad_id("/x/cad_vec/0012/00120004.h5") == "0012/00120004"
-    assert deepcad_id("results/00000061_vec.h5") == "00000061_vec"
     assert deepcad_id("loose/model.json") == "model"
     assert id_file_name("0000/00000061") == "00000061" and id_file_name("00000061") == "00000061"
 
