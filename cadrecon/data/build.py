@@ -1,0 +1,590 @@
+"""The benchmark builder: models of a source -> WebDataset shards + ``manifest.json`` (DESIGN.md §3).
+
+Per model, in a worker process (:class:`SampleJob`): the program (vector; models beyond
+DeepCAD's limits are rejected), its solid (one or more BRepCheck-valid solids from closed
+wires, as DeepCAD's data has multi-body models), the fine mesh, a hand-held orbit of ``views``
+frames seeded by the build seed and the id, the renders, and ``N_POINTS_GT`` surface samples of
+the source's solid on the evaluation protocol's tessellation (DeepCAD's ``json2pc``), seeded the
+same way. A model that fails (kernel error, timeout, crash, render failure) is recorded with its
+reason and skipped; the build goes on.
+
+Shards and resuming. The plan is a pure function of the source's model list and the shard
+size: per split, models sorted by id, model i in shard ``{split}-{i // shard_size:06d}.tar``.
+A shard is written under a temporary name, then renamed, then its *record*
+(``records/<shard>.json``: its models, which were written, rejected or failed and why, its size
+and SHA-256) is written the same way; the record is the shard's commit mark. On a rerun a shard
+whose record, size and hash match is kept, anything else (a temp file, a tar without record, a
+tar that does not match its record) is redone. So an interrupted build (SIGKILL included)
+resumes where it stopped and never leaves a half-written shard under a final name.
+
+Parts. ``parts=P, part=I`` builds shards I, I+P, I+2P, ... of the global shard order (train,
+validation, test; by index) and writes ``manifest.part-I.json`` instead of ``manifest.json``;
+:func:`merge_manifests` joins the parts' manifests (and, from several folders, their shards) so
+a SLURM array or a Ray job runs the unchanged command once per part.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+import sys
+import tarfile
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT
+from cadrecon.data.sources import SPLITS, ModelRef, ModelSource, shard_key
+
+log = logging.getLogger(__name__)
+
+FORMAT = "cadrecon-shards/1"
+MANIFEST = "manifest.json"
+BUILD_RECORD = "build.json"
+RECORDS_DIR = "records"
+TEMP_SUFFIX = ".tmp"
+WRITTEN, REJECTED, FAILED = "written", "rejected", "failed"
+# Replacing a worker now and then bounds the memory OCCT accumulates over many builds.
+TASKS_PER_WORKER = 500
+# Kept in the fork server so that each worker starts with the kernel, mesher and renderers loaded.
+WORKER_PRELOAD = ("cadrecon.cad.kernel", "cadrecon.cad.mesh", "cadrecon.data.build")
+
+
+class BuildError(RuntimeError):
+    """A build that cannot run or be merged as asked (the message says which file or setting)."""
+
+
+# ------------------------------------------------------------------------------ settings
+@dataclass(frozen=True)
+class BuildSettings:
+    """What every sample of a build shares; a rerun or another part must use the same."""
+
+    views: int = 36
+    size: int = 224  # square images, H = W = size
+    renderer: str = "egl"  # falls back to raycast, with a warning, where EGL is missing
+    shard_size: int = 256  # models planned per shard (written ones: fewer where some fail)
+    seed: int = 0
+    points: int = N_POINTS_GT
+    png_compression: int = 6  # zlib level of the PNG frames (0-9)
+
+    def __post_init__(self) -> None:
+        for name in ("views", "size", "shard_size", "points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.views > 1000:
+            raise ValueError(f"views must be <= 1000 (frames are named 000.png ... 999.png), got {self.views}")
+        if not 0 <= self.png_compression <= 9:
+            raise ValueError(f"png_compression must be in 0..9, got {self.png_compression}")
+
+
+def model_seed(build_seed: int, model_id: str, purpose: str) -> int:
+    """A 63-bit seed for one model and one purpose ("trajectory", "points"): the same for a
+    model whatever else is built, in whichever worker, part or order."""
+    digest = hashlib.blake2b(f"{build_seed}/{purpose}/{model_id}".encode("utf-8"), digest_size=8).digest()
+    return int.from_bytes(digest, "big") >> 1
+
+
+# --------------------------------------------------------------------------------- plan
+@dataclass(frozen=True)
+class Shard:
+    split: str
+    index: int
+    models: Tuple[ModelRef, ...]
+
+    @property
+    def name(self) -> str:
+        return f"{self.split}-{self.index:06d}"
+
+    @property
+    def file_name(self) -> str:
+        return f"{self.name}.tar"
+
+
+def plan_shards(models: Sequence[ModelRef], shard_size: int) -> List[Shard]:
+    """Every shard of a build in the global order (train, validation, test; by index)."""
+    shards: List[Shard] = []
+    for split in SPLITS:
+        members = sorted((m for m in models if m.split == split), key=lambda m: m.id)
+        for index, start in enumerate(range(0, len(members), shard_size)):
+            shards.append(Shard(split, index, tuple(members[start:start + shard_size])))
+    unknown = sorted({m.split for m in models} - set(SPLITS))
+    if unknown:
+        raise BuildError(f"models in unknown split(s) {unknown}; splits are {list(SPLITS)}")
+    return shards
+
+
+def part_shards(shards: Sequence[Shard], parts: int, part: int) -> List[Shard]:
+    """The shards part ``part`` of ``parts`` builds: every ``parts``-th, starting at ``part``."""
+    if parts < 1 or not 0 <= part < parts:
+        raise ValueError(f"part must be in 0..{parts - 1} for {parts} parts, got {part}")
+    return list(shards[part::parts])
+
+
+# ---------------------------------------------------------------------- one model (worker)
+@dataclass
+class ModelOutcome:
+    """What happened to one model; ``members`` (name, bytes) in tar order when written."""
+
+    id: str
+    status: str  # WRITTEN | REJECTED | FAILED
+    stage: Optional[str] = None  # where it stopped: program, solid, mesh, render, points, worker
+    reason: Optional[str] = None
+    members: Optional[List[Tuple[str, bytes]]] = None
+    renderer: Optional[str] = None  # the renderer that drew it (after any fallback)
+
+    def entry(self, split: str) -> Dict[str, Any]:
+        return {"id": self.id, "split": split, "stage": self.stage, "reason": self.reason}
+
+
+_PROCESS_RENDERERS: Dict[str, Any] = {}
+
+
+def process_renderer(name: str) -> Any:
+    """This process's renderer ``name``, made on first use: every worker owns its own GL context
+    (created after the fork, see ``cadrecon.render.renderers.egl``) and keeps it for all its models."""
+    if name not in _PROCESS_RENDERERS:
+        from cadrecon.render import build_renderer
+
+        _PROCESS_RENDERERS[name] = build_renderer(name)
+    return _PROCESS_RENDERERS[name]
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _png(image: np.ndarray, level: int) -> bytes:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="PNG", compress_level=level)
+    return buffer.getvalue()
+
+
+@dataclass(frozen=True)
+class SampleJob:
+    """Program -> solid -> mesh -> views -> points -> encoded sample, for one model (picklable)."""
+
+    source: ModelSource
+    settings: BuildSettings
+
+    def __call__(self, ref: ModelRef) -> ModelOutcome:
+        from cadrecon.cad.errors import CadError
+
+        stages = ["program"]  # _run appends each stage it enters: the last one is where it stopped
+        try:
+            return self._run(ref, stages)
+        except CadError as error:
+            return ModelOutcome(ref.id, error.status, stages[-1], error.reason)
+        except Exception as error:  # noqa: BLE001 - one model's failure of any kind is recorded, not raised
+            reason = getattr(error, "reason", None) or str(error)
+            return ModelOutcome(ref.id, FAILED, stages[-1], f"{type(error).__name__}: {reason}")
+
+    def _run(self, ref: ModelRef, stages: List[str]) -> ModelOutcome:
+        from cadrecon.cad.kernel import build_solid
+        from cadrecon.cad.mesh import FINE_TESSELLATION, PROTOCOL_TESSELLATION, sample_surface, tessellate
+        from cadrecon.render import HandheldOrbit
+
+        settings = self.settings
+        model = self.source.load(ref)
+        vector = np.asarray(model.vector)
+        if vector.ndim != 2 or vector.shape[1] != 17 or len(vector) < 2 or vector[-1, 0] != EOS_IDX:
+            return ModelOutcome(ref.id, REJECTED, "program",
+                                f"program must be (N, 17) ending with one EOS row, got shape {vector.shape}")
+        if np.any(vector[:-1, 0] == EOS_IDX):
+            return ModelOutcome(ref.id, REJECTED, "program", "EOS row before the end of the program")
+
+        stages.append("solid")
+        built = build_solid(model.geometry)
+        # DeepCAD's data has multi-body models (disjoint NewBody/Join), so several solids are
+        # accepted; each must be valid, from closed wires.
+        if not (built.valid and built.wires_closed and built.n_solids >= 1):
+            return ModelOutcome(ref.id, REJECTED, "solid", built.reason or "no valid solid")
+
+        stages.append("mesh")
+        mesh = tessellate(built.shape, FINE_TESSELLATION)
+
+        stages.append("render")
+        trajectory_seed = model_seed(settings.seed, ref.id, "trajectory")
+        trajectory = HandheldOrbit(num_views=settings.views).sample(
+            trajectory_seed, (settings.size, settings.size), points=mesh.vertices)
+        intrinsics, extrinsics = trajectory.intrinsics(), trajectory.extrinsics()
+        rendered = process_renderer(settings.renderer).render(mesh, intrinsics, extrinsics,
+                                                              (settings.size, settings.size))
+        empty = [v for v in range(settings.views) if not rendered.mask[v].any()]
+        if empty:
+            return ModelOutcome(ref.id, FAILED, "render", f"views {empty} show nothing of the object")
+
+        stages.append("points")
+        points_seed = model_seed(settings.seed, ref.id, "points")
+        points = sample_surface(built.shape, settings.points, points_seed, PROTOCOL_TESSELLATION)
+
+        meta = {
+            "id": ref.id,
+            "source": self.source.name,
+            "source_info": model.info,
+            "split": ref.split,
+            "image_size": [settings.size, settings.size],
+            "num_views": settings.views,
+            "renderer": rendered.renderer,
+            "gt_solid": model.gt_solid,
+            "n_solids": built.n_solids,
+            "mesh_faces": int(len(mesh.faces)),
+            "points": {"count": settings.points, "tessellation": "protocol"},
+            "seeds": {"build": settings.seed, "trajectory": trajectory_seed, "points": points_seed},
+            "trajectory": trajectory.to_dict(),
+        }
+        members = [("cad.npy", _npy(vector.astype(np.int16)))]
+        members += [(f"{v:03d}.png", _png(rendered.rgb[v], settings.png_compression)) for v in range(settings.views)]
+        members += [("intrinsics.npy", _npy(intrinsics.astype(np.float32))),
+                    ("extrinsics.npy", _npy(extrinsics.astype(np.float32))),
+                    ("points.npy", _npy(points.astype(np.float32))),
+                    ("meta.json", json.dumps(meta, sort_keys=True).encode("utf-8"))]
+        return ModelOutcome(ref.id, WRITTEN, members=members, renderer=rendered.renderer)
+
+
+# ---------------------------------------------------------------------- files on disk
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    temp = path.with_name(path.name + TEMP_SUFFIX)
+    with open(temp, "wb") as stream:
+        stream.write(data)
+        stream.flush()
+        os.fsync(stream.fileno())
+    os.replace(temp, path)
+
+
+def _write_json(path: Path, value: Any) -> None:
+    _atomic_write_bytes(path, (json.dumps(value, indent=1, sort_keys=True) + "\n").encode("utf-8"))
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise BuildError(f"cannot read {path}: {error}") from error
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_shard(path: Path, samples: Iterable[Tuple[str, List[Tuple[str, bytes]]]]) -> Dict[str, Any]:
+    """Write (key, members) samples as one tar under a temporary name, then rename it.
+
+    Members carry no time stamp or owner, so the same samples always give the same bytes.
+    Returns the shard's size and SHA-256.
+    """
+    temp = path.with_name(path.name + TEMP_SUFFIX)
+    with open(temp, "wb") as stream:
+        with tarfile.open(fileobj=stream, mode="w", format=tarfile.PAX_FORMAT) as tar:
+            for key, members in samples:
+                for member, data in members:
+                    info = tarfile.TarInfo(f"{key}.{member}")
+                    info.size, info.mode, info.mtime = len(data), 0o644, 0
+                    tar.addfile(info, io.BytesIO(data))
+        stream.flush()
+        os.fsync(stream.fileno())
+    info = {"bytes": temp.stat().st_size, "sha256": file_sha256(temp)}
+    os.replace(temp, path)
+    return info
+
+
+def _shard_is_finished(out: Path, shard: Shard) -> Optional[Dict[str, Any]]:
+    """The record of ``shard`` if its tar is there, complete and unchanged; None otherwise."""
+    record_path, tar_path = out / RECORDS_DIR / f"{shard.name}.json", out / shard.file_name
+    if not (record_path.is_file() and tar_path.is_file()):
+        return None
+    try:
+        record = json.loads(record_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if record.get("models") != [m.id for m in shard.models]:
+        return None  # the plan changed (another source listing): the shard holds other models
+    if tar_path.stat().st_size != record.get("bytes") or file_sha256(tar_path) != record.get("sha256"):
+        return None
+    return record
+
+
+def _clear_leftovers(out: Path, shard: Shard, finished: bool) -> None:
+    """Remove an interrupted run's temporary files of ``shard`` and, unless it is finished, the
+    tar and record it may have left (a tar renamed just before the run died has no record)."""
+    tar, record = out / shard.file_name, out / RECORDS_DIR / f"{shard.name}.json"
+    leftovers = [tar.with_name(tar.name + TEMP_SUFFIX), record.with_name(record.name + TEMP_SUFFIX)]
+    for path in leftovers + ([] if finished else [tar, record]):
+        path.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------- manifests
+def summarize(build: Dict[str, Any], records: Sequence[Dict[str, Any]],
+              source_rejections: Sequence[Dict[str, Any]], plan: Dict[str, int]) -> Dict[str, Any]:
+    """A manifest from shard records: counts per split, every rejected/failed model with its
+    reason (source-level rejections included), the shards with their sizes and hashes."""
+    per_split = {split: {"in": 0, WRITTEN: 0, REJECTED: 0, FAILED: 0, "shards": 0} for split in SPLITS}
+    shards: Dict[str, Any] = {}
+    rejected: List[Dict[str, Any]] = list(source_rejections)
+    failed: List[Dict[str, Any]] = []
+    renderers: Counter = Counter()
+    for record in sorted(records, key=lambda r: (SPLITS.index(r["split"]), r["index"])):
+        counts = per_split[record["split"]]
+        counts["in"] += len(record["models"])
+        counts[WRITTEN] += len(record[WRITTEN])
+        counts[REJECTED] += len(record[REJECTED])
+        counts[FAILED] += len(record[FAILED])
+        counts["shards"] += 1
+        rejected += record[REJECTED]
+        failed += record[FAILED]
+        renderers.update(record["renderers"])
+        shards[record["shard"]] = {"split": record["split"], "samples": len(record[WRITTEN]),
+                                   "bytes": record["bytes"], "sha256": record["sha256"]}
+    for entry in source_rejections:
+        if entry["split"] in per_split:
+            per_split[entry["split"]]["in"] += 1
+            per_split[entry["split"]][REJECTED] += 1
+    models = {"in": sum(c["in"] for c in per_split.values()) + sum(1 for e in source_rejections if e["split"] is None),
+              WRITTEN: sum(c[WRITTEN] for c in per_split.values()),
+              REJECTED: len(rejected), FAILED: len(failed)}
+    return {
+        "format": FORMAT,
+        "build": build,
+        "counts": {split: per_split[split][WRITTEN] for split in SPLITS},
+        "models": models,
+        "splits": per_split,
+        "plan": plan,
+        "shards": shards,
+        "renderers": dict(sorted(renderers.items())),
+        REJECTED: sorted(rejected, key=lambda e: e["id"]),
+        FAILED: sorted(failed, key=lambda e: e["id"]),
+    }
+
+
+def _part_manifest_name(part: int) -> str:
+    return f"manifest.part-{part}.json"
+
+
+def _check_build_record(out: Path, build: Dict[str, Any]) -> None:
+    """A folder holds one build: a rerun (or another part) must use the same settings and source."""
+    path = out / BUILD_RECORD
+    if path.is_file():
+        previous = _read_json(path)
+        if previous != build:
+            keys = sorted(k for k in set(previous) | set(build) if previous.get(k) != build.get(k))
+            raise BuildError(f"{out} holds a build with other settings ({', '.join(keys)} differ: "
+                             f"{ {k: previous.get(k) for k in keys} } there, { {k: build.get(k) for k in keys} } now); "
+                             "use another folder or the same settings")
+    else:
+        _write_json(path, build)
+
+
+# -------------------------------------------------------------------------------- build
+def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings = BuildSettings(),
+                 workers: int = 2, timeout_s: float = 120.0, parts: int = 1, part: int = 0,
+                 progress: bool = True) -> Dict[str, Any]:
+    """Build (or resume) the shards of ``source`` in ``out``; returns the manifest written.
+
+    With ``parts`` > 1 only this part's shards are built and ``manifest.part-<part>.json`` is
+    written (join the parts with :func:`merge_manifests`).
+    """
+    from cadrecon.cad.pool import OK, WorkerPool
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RECORDS_DIR).mkdir(exist_ok=True)
+    started = time.perf_counter()
+
+    refs, source_rejections = source.models()
+    shards = plan_shards(refs, settings.shard_size)
+    build = {"format": FORMAT, "settings": asdict(settings), "source": source.describe(), "parts": parts}
+    _check_build_record(out, build)
+    plan = {split: sum(1 for s in shards if s.split == split) for split in SPLITS}
+    if parts == 1:
+        _remove_unplanned_shards(out, shards)
+
+    mine = part_shards(shards, parts, part)
+    records: Dict[str, Dict[str, Any]] = {}
+    pending: List[Shard] = []
+    for shard in mine:
+        record = _shard_is_finished(out, shard)
+        _clear_leftovers(out, shard, finished=record is not None)
+        if record is None:
+            pending.append(shard)
+        else:
+            records[shard.name] = record
+    if records:
+        log.info("%s: %d of %d shards already complete, kept", out, len(records), len(mine))
+
+    tasks = [(shard, ref) for shard in pending for ref in shard.models]
+    outcomes: Dict[str, Dict[str, ModelOutcome]] = {shard.name: {} for shard in pending}
+    job = SampleJob(source, settings)
+    status_counts: Counter = Counter()
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), desc=f"build {out.name}", unit="model", file=sys.stderr,
+               disable=not progress or not tasks, dynamic_ncols=True)
+    with WorkerPool(workers=workers, timeout_s=timeout_s, preload=WORKER_PRELOAD,
+                    max_tasks_per_worker=TASKS_PER_WORKER) as pool:
+        for result in pool.imap_unordered(job, [ref for _, ref in tasks]):
+            shard, ref = tasks[result.index]
+            outcome = result.value if result.status == OK else \
+                ModelOutcome(ref.id, FAILED, "worker", f"{result.status}: {result.reason}")
+            outcomes[shard.name][ref.id] = outcome
+            status_counts[outcome.status] += 1
+            bar.update(1)
+            bar.set_postfix(status_counts, refresh=False)
+            if len(outcomes[shard.name]) == len(shard.models):
+                records[shard.name] = _commit_shard(out, shard, outcomes.pop(shard.name))
+    bar.close()
+
+    rejections = [{"id": r.id, "split": r.split, "stage": "source", "reason": r.reason}
+                  for r in source_rejections] if part == 0 else []
+    manifest = summarize(build, list(records.values()), rejections, plan)
+    elapsed = time.perf_counter() - started
+    done = sum(status_counts.values())
+    manifest["run"] = {"elapsed_s": round(elapsed, 3), "models_processed": done,
+                       "models_per_s": round(done / elapsed, 3) if elapsed > 0 else None,
+                       "shards_kept": len(mine) - len(pending), "workers": workers}
+    if parts > 1:
+        manifest["part"] = {"index": part, "count": parts}
+        _write_json(out / _part_manifest_name(part), manifest)
+    else:
+        _write_json(out / MANIFEST, manifest)
+    models = manifest["models"]
+    print(f"data build: {models[WRITTEN]} written, {models[REJECTED]} rejected, {models[FAILED]} failed "
+          f"of {models['in']} models in {len(records)} shards -> {out}", file=sys.stderr)
+    return manifest
+
+
+def _commit_shard(out: Path, shard: Shard, outcomes: Dict[str, ModelOutcome]) -> Dict[str, Any]:
+    """Write one finished shard and then its record (the commit mark)."""
+    ordered = [outcomes[ref.id] for ref in shard.models]
+    written = [o for o in ordered if o.status == WRITTEN]
+    info = write_shard(out / shard.file_name, ((shard_key(o.id), o.members) for o in written))
+    split = shard.split
+    record = {
+        "shard": shard.name, "split": split, "index": shard.index,
+        "models": [ref.id for ref in shard.models],
+        WRITTEN: [o.id for o in written],
+        REJECTED: [o.entry(split) for o in ordered if o.status == REJECTED],
+        FAILED: [o.entry(split) for o in ordered if o.status == FAILED],
+        "renderers": dict(Counter(o.renderer for o in written)),
+        **info,
+    }
+    _write_json(out / RECORDS_DIR / f"{shard.name}.json", record)
+    return record
+
+
+def _remove_unplanned_shards(out: Path, shards: Sequence[Shard]) -> None:
+    """A one-part rebuild whose source shrank must not leave shards a reader would still find."""
+    planned = {s.file_name for s in shards}
+    for split in SPLITS:
+        for path in out.glob(f"{split}-[0-9][0-9][0-9][0-9][0-9][0-9].tar"):
+            if path.name not in planned:
+                log.warning("removing %s: not in the plan of this build", path)
+                path.unlink()
+                (out / RECORDS_DIR / f"{path.stem}.json").unlink(missing_ok=True)
+
+
+# -------------------------------------------------------------------------------- merge
+def merge_manifests(folders: Sequence[str | Path], out: Optional[str | Path] = None,
+                    verify: bool = False) -> Dict[str, Any]:
+    """Join the part manifests found in ``folders`` into ``out/manifest.json``.
+
+    Every part 0..P-1 of one build must be there exactly once, every planned shard present in
+    exactly one part and on disk with its recorded size (and SHA-256 with ``verify``). Shards in
+    a folder other than ``out`` are linked (copied across file systems) into ``out``.
+    """
+    folders = [Path(f) for f in folders]
+    if not folders:
+        raise BuildError("merge needs at least one folder")
+    if out is None:
+        if len(set(f.resolve() for f in folders)) > 1:
+            raise BuildError("merging several folders needs an output folder (-o)")
+        out = folders[0]
+    out = Path(out)
+
+    parts: Dict[int, Tuple[Path, Dict[str, Any]]] = {}
+    for folder in dict.fromkeys(f.resolve() for f in folders):
+        found = sorted(folder.glob("manifest.part-*.json"))
+        if not found:
+            raise BuildError(f"no part manifest (manifest.part-I.json) in {folder}")
+        for path in found:
+            manifest = _read_json(path)
+            if "part" not in manifest:
+                raise BuildError(f"{path} is not a part manifest")
+            index = manifest["part"]["index"]
+            if index in parts:
+                raise BuildError(f"part {index} twice: {parts[index][0]} and {folder}")
+            parts[index] = (folder, manifest)
+
+    first_folder, first = parts[min(parts)]
+    count = first["part"]["count"]
+    for index, (folder, manifest) in parts.items():
+        if manifest["build"] != first["build"] or manifest["part"]["count"] != count:
+            raise BuildError(f"part {index} in {folder} belongs to another build than part "
+                             f"{min(parts)} in {first_folder}")
+    missing_parts = sorted(set(range(count)) - set(parts))
+    if missing_parts:
+        raise BuildError(f"missing part manifest(s) {missing_parts} of {count}")
+
+    plan = first["plan"]
+    planned = {f"{split}-{i:06d}" for split in SPLITS for i in range(plan.get(split, 0))}
+    owner: Dict[str, int] = {}
+    for index, (folder, manifest) in sorted(parts.items()):
+        for name in manifest["shards"]:
+            if name in owner:
+                raise BuildError(f"shard {name} built by parts {owner[name]} and {index}")
+            owner[name] = index
+    missing = sorted(planned - set(owner))
+    unplanned = sorted(set(owner) - planned)
+    if missing or unplanned:
+        raise BuildError(f"shards missing: {missing[:20]}{'...' if len(missing) > 20 else ''}; "
+                         f"not in the plan: {unplanned[:20]}")
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RECORDS_DIR).mkdir(exist_ok=True)
+    records = []
+    for name, index in sorted(owner.items()):
+        folder = parts[index][0]
+        record = _read_json(folder / RECORDS_DIR / f"{name}.json")
+        source = folder / f"{name}.tar"
+        if not source.is_file() or source.stat().st_size != record["bytes"]:
+            raise BuildError(f"shard {source} missing or not the size its record says ({record['bytes']} bytes)")
+        if verify and file_sha256(source) != record["sha256"]:
+            raise BuildError(f"shard {source} does not match its recorded SHA-256")
+        if folder != out.resolve():
+            _link_or_copy(source, out / source.name)
+            _write_json(out / RECORDS_DIR / f"{name}.json", record)
+        records.append(record)
+    source_rejections = [e for e in parts[0][1][REJECTED] if e["stage"] == "source"]
+    manifest = summarize(first["build"], records, source_rejections, plan)
+    manifest["merged_from"] = {str(index): str(folder) for index, (folder, _) in sorted(parts.items())}
+    if out.resolve() not in {f for f, _ in parts.values()}:
+        _write_json(out / BUILD_RECORD, first["build"])
+    _write_json(out / MANIFEST, manifest)
+    models = manifest["models"]
+    print(f"data merge: {count} parts, {len(records)} shards, {models[WRITTEN]} written, "
+          f"{models[REJECTED]} rejected, {models[FAILED]} failed -> {out / MANIFEST}", file=sys.stderr)
+    return manifest
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    temp = target.with_name(target.name + TEMP_SUFFIX)
+    temp.unlink(missing_ok=True)
+    try:
+        os.link(source, temp)
+    except OSError:  # another file system, or links not supported
+        shutil.copyfile(source, temp)
+    os.replace(temp, target)

@@ -1,0 +1,255 @@
+"""The Lightning DataModule: shards -> batches of posed views, for fit/validate/test/predict.
+
+Batches follow the contract of :mod:`cadrecon.data.batch`. Stages read splits as
+``fit`` -> train (and validation), ``validate`` -> validation, ``test`` and ``predict`` -> test.
+How the shards are divided between ranks and workers, and why, is in :mod:`cadrecon.data.reading`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Optional, Tuple
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset
+
+from cadrecon.data.batch import collate_items, sample_to_item
+from cadrecon.data.reading import (
+    ShardError,
+    SkippedShards,
+    SplitShards,
+    current_reader_slot,
+    decode_sample,
+    distributed_rank_world,
+    frame_count,
+    iter_eval_samples,
+    iter_train_samples,
+)
+
+
+class TrainStream(IterableDataset):
+    """Endless shuffled samples, cut into a fixed number of batches per epoch.
+
+    Each rank yields exactly ``batches_per_rank`` batches per epoch, shared out over its
+    loader workers, so DDP ranks never wait on each other at the end of an epoch. All samples
+    of a batch get the same number of views N, drawn uniformly in ``views`` per batch, and
+    each sample's N frames are drawn at random and kept in trajectory (chronological) order:
+    VGGT's global attention has no key mask, so a padded view would leak into the real ones.
+    ``skip_batches`` drops the first batches of the epoch (replaying their random draws without
+    decoding anything), which is how a run resumed mid-epoch continues exactly; it needs the
+    same number of workers as the interrupted run.
+    """
+
+    def __init__(self, shards: SplitShards, batches_per_rank: int, batch_size: int,
+                 views: Tuple[int, int], image_size: int, use_cameras: bool,
+                 shuffle_buffer: int, seed: int, lenient: bool) -> None:
+        self.shards, self.batches_per_rank, self.batch_size = shards, batches_per_rank, batch_size
+        self.views, self.image_size, self.use_cameras = views, image_size, use_cameras
+        self.shuffle_buffer, self.seed, self.lenient = shuffle_buffer, seed, lenient
+        self.epoch = 0  # set by EpochLoader before each pass
+        self.skip_batches = 0
+        self.skipped = SkippedShards(shards.paths)
+
+    def __len__(self) -> int:
+        return self.batches_per_rank
+
+    def _my_batches(self) -> range:
+        """This worker's batch numbers within the epoch (the loader takes workers in turn)."""
+        info = torch.utils.data.get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        return range(worker, self.batches_per_rank, workers)
+
+    def __iter__(self) -> Iterator[Dict[str, Any]]:
+        # read the position now: a generator body would only run at the first next()
+        return self._batches(self.epoch, self.skip_batches)
+
+    def _batches(self, epoch: int, skip_batches: int) -> Iterator[Dict[str, Any]]:
+        slot = current_reader_slot()
+        rng = np.random.default_rng([self.seed, epoch, slot.index, 1])
+        stream = iter_train_samples(self.shards, slot, self.seed, epoch, self.lenient, self.skipped)
+        buffer: List[Dict[str, Any]] = []
+        lo, hi = self.views
+        for batch_number in self._my_batches():
+            replay = batch_number < skip_batches
+            n_views = int(rng.integers(lo, hi + 1))
+            items = []
+            while len(items) < self.batch_size:
+                while len(buffer) < max(1, self.shuffle_buffer):
+                    buffer.append(next(stream))
+                raw = buffer.pop(int(rng.integers(len(buffer))))
+                n_frames = frame_count(raw)
+                frames = np.sort(rng.choice(n_frames, size=min(n_views, n_frames), replace=False)).tolist()
+                if replay:
+                    items.append(None)
+                    continue
+                try:
+                    sample = decode_sample(raw, frames)
+                except ShardError:
+                    if not self.lenient:
+                        raise
+                    self.skipped.mark(raw["__shard__"])
+                    continue  # the next sample of the buffer takes its place
+                items.append(sample_to_item(sample, frames, self.image_size, self.use_cameras))
+            if not replay:
+                yield collate_items(items)
+
+
+class EpochLoader(DataLoader):
+    """A loader over a :class:`TrainStream` that tells the stream which epoch each pass is.
+
+    Lightning builds the training loader once and iterates it every epoch; each pass must draw
+    new views and a new shard order, and only the first pass after a resume skips batches.
+    Workers are not persistent, so each pass's workers start from the stream as it is then.
+    """
+
+    def __init__(self, dataset: TrainStream, first_epoch: int, **kwargs: Any) -> None:
+        super().__init__(dataset, batch_size=None, **kwargs)
+        self._next_epoch = first_epoch
+
+    def __iter__(self):
+        self.dataset.epoch = self._next_epoch
+        self._next_epoch += 1
+        iterator = super().__iter__()  # workers receive a copy of the stream as it is now
+        self.dataset.skip_batches = 0
+        return iterator
+
+
+class EvalStream(IterableDataset):
+    """Every sample of a split exactly once across ranks/workers, views chosen by a policy."""
+
+    def __init__(self, shards: SplitShards, batch_size: int, n_views: int, image_size: int,
+                 use_cameras: bool, selection: str, selection_kwargs: Dict[str, Any],
+                 lenient: bool) -> None:
+        self.shards, self.batch_size, self.n_views = shards, batch_size, n_views
+        self.image_size, self.use_cameras, self.lenient = image_size, use_cameras, lenient
+        self.selection, self.selection_kwargs = selection, selection_kwargs
+        self.skipped = SkippedShards(shards.paths)
+
+    def __iter__(self) -> Iterator[Dict[str, Any]]:
+        from cadrecon.selection import build_policy, ViewCandidates
+
+        policy = build_policy({"name": self.selection, **self.selection_kwargs})
+        items = []
+        for raw in iter_eval_samples(self.shards, current_reader_slot(), self.lenient, self.skipped):
+            try:
+                sample = decode_sample(raw)
+            except ShardError:
+                if not self.lenient:
+                    raise
+                self.skipped.mark(raw["__shard__"])
+                continue
+            candidates = ViewCandidates(sample.images, sample.intrinsics, sample.extrinsics, key=sample.id)
+            frames = policy.select(candidates, self.n_views)
+            items.append(sample_to_item(sample, frames, self.image_size, self.use_cameras))
+            if len(items) == self.batch_size:
+                yield collate_items(items)
+                items = []
+        if items:
+            yield collate_items(items)
+
+
+class ShardDataModule(pl.LightningDataModule):
+    """Posed multi-view CAD samples streamed from the shards of ``cadrecon data build``.
+
+    Args:
+        root: folder written by ``cadrecon data build`` (shards + manifest.json).
+        batch_size: models per batch on each device.
+        num_workers: loader worker processes per device.
+        image_size: side of the square images given to the backbone (a multiple of 14).
+        train_views: inclusive range of views drawn per training batch (paper: 2..8).
+        eval_views: views per sample for validation/test/predict.
+        selection: view-selection policy for evaluation (``random``, ``uniform``, ``gad``).
+        selection_kwargs: the policy's arguments (e.g. GAD's lambda weights).
+        use_cameras: give the model the cameras; False is the no-camera ablation.
+        shuffle_buffer: training samples held for shuffling, per reader.
+        seed: base seed of view draws and shard order.
+        lenient: skip (and count, see :meth:`skipped_shards`) damaged shards instead of failing.
+    """
+
+    def __init__(self, root: str = "data/shards", batch_size: int = 4, num_workers: int = 0,
+                 image_size: int = 224, train_views: Tuple[int, int] = (2, 8),
+                 eval_views: int = 8, selection: str = "gad",
+                 selection_kwargs: Optional[Dict[str, Any]] = None, use_cameras: bool = True,
+                 shuffle_buffer: int = 64, seed: int = 0, lenient: bool = False) -> None:
+        super().__init__()
+        if image_size % 14:
+            raise ValueError(f"image_size must be a multiple of 14 (the patch size), got {image_size}")
+        if len(train_views) != 2 or not 1 <= train_views[0] <= train_views[1]:
+            raise ValueError(f"train_views must be (min, max) with 1 <= min <= max, got {train_views}")
+        if eval_views < 1 or batch_size < 1 or num_workers < 0:
+            raise ValueError(f"need eval_views >= 1, batch_size >= 1, num_workers >= 0; got "
+                             f"{eval_views}, {batch_size}, {num_workers}")
+        from cadrecon.selection import SELECTION
+
+        SELECTION.get(selection)  # an unknown policy fails now, not at the first validation
+        self.save_hyperparameters()
+        self.root = Path(root)
+        self.selection_kwargs = dict(selection_kwargs or {})
+        self._resume_position: Dict[str, int] = {}
+        self._streams: Dict[str, TrainStream | EvalStream] = {}
+
+    def _world_size(self) -> int:
+        trainer = getattr(self, "trainer", None)
+        return trainer.world_size if trainer is not None else distributed_rank_world()[1]
+
+    def train_stream(self, epoch: int = 0, skip_batches: int = 0) -> TrainStream:
+        """The training stream of this rank (``batches_per_rank`` equal on every rank)."""
+        hp = self.hparams
+        shards = SplitShards.from_manifest(self.root, "train")
+        if shards.total == 0:
+            raise ShardError(f"{self.root} has no training samples")
+        batches = max(1, math.ceil(shards.total / (hp.batch_size * self._world_size())))
+        stream = TrainStream(shards, batches, hp.batch_size, tuple(hp.train_views), hp.image_size,
+                             hp.use_cameras, hp.shuffle_buffer, hp.seed, hp.lenient)
+        stream.epoch, stream.skip_batches = epoch, skip_batches
+        self._streams["train"] = stream
+        return stream
+
+    def eval_stream(self, split: str) -> EvalStream:
+        """Every sample of ``split`` ("validation" or "test") once across all ranks and workers."""
+        hp = self.hparams
+        stream = EvalStream(SplitShards.from_manifest(self.root, split), hp.batch_size, hp.eval_views,
+                            hp.image_size, hp.use_cameras, hp.selection, self.selection_kwargs, hp.lenient)
+        self._streams[split] = stream
+        return stream
+
+    def train_dataloader(self) -> DataLoader:
+        trainer = getattr(self, "trainer", None)
+        epoch = trainer.current_epoch if trainer is not None else 0
+        skip = self._resume_position.get("batches_done", 0) if self._resume_position.get("epoch") == epoch else 0
+        self._resume_position = {}
+        stream = self.train_stream(epoch, skip)
+        return EpochLoader(stream, first_epoch=epoch, num_workers=self.hparams.num_workers)
+
+    def _eval_loader(self, split: str) -> DataLoader:
+        return DataLoader(self.eval_stream(split), batch_size=None, num_workers=self.hparams.num_workers)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._eval_loader("validation")
+
+    def test_dataloader(self) -> DataLoader:
+        return self._eval_loader("test")
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._eval_loader("test")
+
+    def skipped_shards(self) -> Dict[str, List[str]]:
+        """Lenient mode: the damaged shards this rank's loaders skipped, per split."""
+        return {split: stream.skipped.names for split, stream in self._streams.items()}
+
+    # A checkpoint records how far into its epoch the stream was, so a resumed run continues
+    # with the very next batch instead of restarting the epoch. ``processed`` counts batches
+    # whose training step ran: a checkpoint saved in on_train_batch_end already counts its
+    # batch there (``completed`` does not yet).
+    def state_dict(self) -> Dict[str, Any]:
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return {}
+        progress = trainer.fit_loop.epoch_loop.batch_progress.current
+        return {"epoch": trainer.current_epoch, "batches_done": int(progress.processed)}
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        self._resume_position = dict(state_dict)
