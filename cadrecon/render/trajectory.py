@@ -93,7 +93,8 @@ class HandheldOrbit:
 
     num_views: int = 36
     fov_h_deg_range: tuple[float, float] = (40.0, 55.0)  # drawn once per trajectory
-    # The centre of the elevation oscillation; the oscillation stays inside elevation_limits_deg.
+    # Every elevation, hand shake included, stays inside these limits (away from the poles, where
+    # a look-at camera with a fixed up vector would spin).
     elevation_limits_deg: tuple[float, float] = (-25.0, 65.0)
     elevation_amplitude_deg_range: tuple[float, float] = (5.0, 20.0)
     elevation_cycles_range: tuple[float, float] = (0.5, 2.0)  # up-down periods per orbit
