@@ -208,7 +208,8 @@ def test_chamfer_summary_matches_deepcad_formulas(n: int) -> None:
 def test_chamfer_rejects_invalid_distances_and_invalid_rate_counts() -> None:
     with pytest.raises(ValueError, match="finite"):
         ChamferDistance().update(torch.tensor([1e-3, float("nan")]))
-    assert math.isnan(ChamferDistance().compute()["median"].item())
+    with pytest.warns(UserWarning, match="before the ``update``"):  # torchmetrics' own warning
+        assert math.isnan(ChamferDistance().compute()["median"].item())
     rate = InvalidRate()
     rate.update(torch.tensor([True, False, False]))
     rate.update(torch.tensor([False]))

@@ -45,6 +45,7 @@ from cadrecon.cad.constants import (
     ROW_WIDTH,
     SOL_IDX,
 )
+from cadrecon.cad.deepcad_io import pad_vector
 
 # Arguments compared for equality instead of within the tolerance: they are categorical.
 _EXACT_ARGS = np.zeros((N_COMMANDS, N_ARGS), dtype=bool)
@@ -66,21 +67,18 @@ NanPolicy = Literal["propagate", "omit"]
 
 
 def pad_programs(programs: Sequence[np.ndarray | Tensor], length: int | None = None) -> Tensor:
-    """Stack programs of different lengths into one (B, L, 17) long tensor, padded with EOS rows.
+    """Stack programs of different lengths into one (B, L, 17) long tensor, padded with EOS rows
+    (L = the longest program unless given).
 
     EOS padding is neutral for the accuracy metrics: the GT is cut at its first EOS, and a
     prediction shorter than its GT gets EOS rows that count as wrong commands.
     """
-    rows = [torch.as_tensor(np.asarray(p), dtype=torch.long) for p in programs]
+    rows = [np.asarray(p, dtype=np.int64) for p in programs]
     for i, r in enumerate(rows):
         if r.ndim != 2 or r.shape[1] != ROW_WIDTH:
-            raise ValueError(f"program {i}: expected shape (N, {ROW_WIDTH}), got {tuple(r.shape)}")
+            raise ValueError(f"program {i}: expected shape (N, {ROW_WIDTH}), got {r.shape}")
     length = max([len(r) for r in rows] + [1]) if length is None else length
-    out = torch.as_tensor(EOS_VEC, dtype=torch.long).repeat(len(rows), length, 1)  # (B, L, 17)
-    for i, r in enumerate(rows):
-        n = min(len(r), length)
-        out[i, :n] = r[:n]
-    return out
+    return torch.from_numpy(np.stack([pad_vector(r, length) for r in rows]))
 
 
 @dataclass(frozen=True)
