@@ -35,6 +35,8 @@ LORA_TARGETS_WITH_DINO = r"(frame_blocks|global_blocks|patch_embed\.blocks)\.\d+
 
 # CPU timing configurations: (name, backbone kwargs, batch, views, image side).
 CPU_CONFIGS = [
+    ("quickstart (configs/quickstart.yaml's backbone)",
+     dict(img_size=112, embed_dim=64, depth=2, num_heads=4, patch_embed="conv"), 16, 8, 112),
     ("tiny (fixture size)", dict(img_size=56, embed_dim=64, depth=2, num_heads=4,
                                  patch_embed={"type": "dinov2", "depth": 2, "num_heads": 4}), 2, 3, 56),
     ("small", dict(img_size=112, embed_dim=192, depth=4, num_heads=3,
@@ -164,7 +166,7 @@ def main() -> None:
         "| frozen | 0 | 0 % |",
         "",
     ]
-    small_kwargs = CPU_CONFIGS[1][1]
+    small_kwargs = next(kwargs for name, kwargs, *_ in CPU_CONFIGS if name == "small")
     small = build("vggt", **small_kwargs)
     analytic_small, _ = lora_parameters(small, LORA_TARGETS)
     peft_small = peft_lora_parameters(small, LORA_TARGETS, LORA_RANK)
@@ -216,8 +218,10 @@ def main() -> None:
         plain, plain_wall = time_forward_backward(model, images, args.repeats)
         model.gradient_checkpointing = True
         checkpointed, _ = time_forward_backward(model, images, args.repeats)
-        lines.append(f"| {name}: C={kwargs['embed_dim']}, depth {kwargs['depth']}+{kwargs['depth']}, "
-                     f"DINO depth {kwargs['patch_embed']['depth']} | {fmt(numel(model))} | {batch} x {views} x {side}² | "
+        embed = kwargs["patch_embed"]
+        embed_name = f"DINO depth {embed['depth']}" if isinstance(embed, dict) else f"{embed} patch embed"
+        lines.append(f"| {name}: C={kwargs['embed_dim']}, depth {kwargs['depth']}+{kwargs['depth']}, {embed_name} | "
+                     f"{fmt(numel(model))} | {batch} x {views} x {side}² | "
                      f"{plain:.3f} | {checkpointed:.3f} | {plain / batch:.3f} | {plain_wall:.3f} |")
     lines += ["", f"A sample is one object with all its views. Median of {args.repeats} steps after a warm-up. "
               "CPU seconds of this process (1 thread); wall seconds depend on what else shares the 2 cores.", ""]
