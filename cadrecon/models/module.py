@@ -113,6 +113,10 @@ class CadReconModule(pl.LightningModule):
         apply_finetuning(self.backbone, finetune, rank=lora_rank, alpha=lora_alpha,
                          dropout=lora_dropout, target_modules=lora_targets)
 
+        if camera_input:
+            # The encoder's tokens take VGGT's camera-token slot, so the official token is
+            # never used; a trainable parameter without gradient would break DDP's reducer.
+            self.backbone.camera_token.requires_grad_(False)
         feature_dim = self.backbone.output_dim
         self.camera_encoder = (CameraConditionEncoder(embed_dim=self.backbone.embed_dim,
                                                       **(camera_encoder_kwargs or {}))
