@@ -167,6 +167,7 @@ def peaked(length: int, command: int, **args: int) -> tuple[np.ndarray, np.ndarr
     dict(command=SOL_IDX),  # loops that never get a curve
     dict(command=CIRCLE_IDX, r=0),  # zero radius, circles everywhere
     dict(command=EXT_IDX, s=0, e1=128, u=0, b=3),  # collapsed, zero-extent intersections
+    dict(command=EXT_IDX, e1=128, e2=128, u=2),  # two-sided with both extents zero
     dict(command=EOS_IDX),  # an empty program
 ])
 @pytest.mark.parametrize("length", [MAX_TOTAL_LEN, 9])

@@ -309,63 +309,84 @@ def argmax_decode(command_logits: Any, args_logits: Any) -> np.ndarray:
     return np.concatenate([commands[:, None], args], axis=1).astype(np.int64)
 
 
-def _log_softmax(x: np.ndarray) -> np.ndarray:
-    x = x.astype(np.float64)
-    shifted = x - x.max(-1, keepdims=True)
-    return shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
+_RANGED = np.flatnonzero((ARG_LOW > 0) | (ARG_HIGH < ARGS_DIM - 1))  # alpha, f, r, s, b, u
 
 
-class _ArgumentTables:
-    """Per-position argument log-probabilities and best codes within the allowed ranges."""
+class _RowTables:
+    """The best row of every command at every position and its argument regret, precomputed.
+
+    Only two choices depend on the prefix: a curve's end point (the points it must avoid) and
+    the first extrusion's ``b``; both have their own tables. A code's regret is its log-probability
+    minus the best one's, i.e. its logit minus the largest logit: no softmax is needed.
+    """
 
     def __init__(self, args_logits: np.ndarray) -> None:
-        self.logp = _log_softmax(args_logits)  # (L, 16, 256)
-        self.unconstrained = self.logp.max(-1)  # (L, 16)
-        codes = np.arange(ARGS_DIM)
-        allowed = (codes >= ARG_LOW[:, None]) & (codes <= ARG_HIGH[:, None])  # (16, 256)
-        ranged = np.where(allowed, self.logp, -np.inf)
-        self.best = ranged.argmax(-1)  # (L, 16)
-        # Three best end points per axis: the best (x, y) that avoids <= 2 forbidden points
-        # always uses codes among them.
-        self.top_xy = np.argsort(-self.logp[:, [X, Y]], axis=-1, kind="stable")[..., :3]  # (L, 2, 3)
-        nonzero = ranged.copy()
-        nonzero[:, [E1, E2], ZERO_EXTENT_CODE] = -np.inf
-        self.best_nonzero = nonzero.argmax(-1)  # (L, 16), used for e1 and e2
+        gap = args_logits.astype(np.float32)
+        gap = gap - gap.max(-1, keepdims=True)  # (L, 16, 256): each code's regret, <= 0
+        length = len(gap)
+        best = gap.argmax(-1)  # (L, 16)
+        for k in _RANGED:
+            best[:, k] = ARG_LOW[k] + gap[:, k, ARG_LOW[k]:ARG_HIGH[k] + 1].argmax(-1)
+        args = np.broadcast_to(best, (N_COMMANDS, length, N_ARGS)).copy()  # (6, L, 16)
+        args[EXT_IDX, :, [U, E1, E2]] = self._extent(gap, best[:, E1], best[:, E2])  # a first Ext's b is additive
+        args = np.where(_USED[:, None], args, PAD_VAL)
+        first_ops = np.array(FIRST_EXTRUSION_OPERATIONS)
+        first_ext_args = args[EXT_IDX].copy()
+        first_ext_args[:, B] = first_ops[gap[:, B, first_ops].argmax(-1)]
+        commands = np.broadcast_to(np.arange(N_COMMANDS)[:, None, None], (N_COMMANDS, length, 1))
+        self.rows = np.concatenate([commands, args], -1)  # (6, L, 17)
+        self.first_ext_rows = np.concatenate([np.full((length, 1), EXT_IDX), first_ext_args], -1)  # (L, 17)
 
-    def end_point(self, j: int, forbidden: Sequence[Tuple[int, int]]) -> Tuple[int, int]:
-        xs, ys = self.top_xy[j]
-        candidates = [(int(x), int(y)) for x in xs for y in ys if (int(x), int(y)) not in forbidden]
-        return max(candidates, key=lambda p: self.logp[j, X, p[0]] + self.logp[j, Y, p[1]])
+        positions, columns = np.arange(length)[:, None], np.arange(N_ARGS)
 
-    def extent(self, j: int) -> Tuple[int, int, int]:
-        """The most probable (u, e1, e2) with non-zero extent."""
-        best_e1, best_e2 = self.best[j, E1], self.best[j, E2]
-        options = []
-        for u in range(ARG_HIGH[U] + 1):
-            if u == TWO_SIDES and _zero_extent(u, best_e1, best_e2):
-                options += [(u, self.best_nonzero[j, E1], best_e2), (u, best_e1, self.best_nonzero[j, E2])]
-            elif u in (ONE_SIDE, SYMMETRIC) and best_e1 == ZERO_EXTENT_CODE:
-                options.append((u, self.best_nonzero[j, E1], best_e2))
-            else:
-                options.append((u, best_e1, best_e2))
-        lp = self.logp[j]
-        return max(options, key=lambda o: lp[U, o[0]] + lp[E1, o[1]] + lp[E2, o[2]])
+        def regret(arg_codes: np.ndarray, used: np.ndarray) -> np.ndarray:  # (..., L, 16) -> (..., L)
+            return (gap[positions, columns, np.maximum(arg_codes, 0)] * used).sum(-1)
 
-    def row(self, j: int, command: int, state: GrammarState, forbidden: Sequence[Tuple[int, int]]
+        self.regret = regret(args, _USED[:, None]).tolist()  # [command][j]
+        self.first_ext_regret = regret(first_ext_args, _USED[EXT_IDX]).tolist()
+        # Curves: the 9 best (x, y) pairs from the 3 best codes per axis, best first; the best
+        # pair that avoids <= 2 given points is always among them.
+        xy_gap = gap[:, [X, Y]]  # (L, 2, 256)
+        top = np.argpartition(-xy_gap, 3, axis=-1)[..., :3]  # (L, 2, 3), unordered
+        top_gap = np.take_along_axis(xy_gap, top, -1)
+        pair_gap = (top_gap[:, 0, :, None] + top_gap[:, 1, None, :]).reshape(length, 9)
+        pair_codes = np.stack(np.broadcast_arrays(top[:, 0, :, None], top[:, 1, None, :]), -1).reshape(length, 9, 2)
+        order = np.argsort(-pair_gap, axis=-1, kind="stable")
+        self.pairs = [list(map(tuple, p)) for p in np.take_along_axis(pair_codes, order[..., None], 1).tolist()]
+        self.pair_regret = np.take_along_axis(pair_gap, order, -1).tolist()
+
+    @staticmethod
+    def _extent(gap: np.ndarray, e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+        """The most probable (u, e1, e2) with non-zero extent per position: (3, L)."""
+        positions = np.arange(len(gap))
+        nonzero = gap[:, [E1, E2]].copy()
+        nonzero[..., ZERO_EXTENT_CODE] = -np.inf
+        e1_nonzero, e2_nonzero = nonzero.argmax(-1).T  # (L,) each
+        e1_moved = np.where(e1 == ZERO_EXTENT_CODE, e1_nonzero, e1)  # one-sided, symmetric
+        # two-sided: only both at zero is zero; then move the cheaper one
+        both_zero = (e1 == ZERO_EXTENT_CODE) & (e2 == ZERO_EXTENT_CODE)
+        move_e1 = gap[positions, E1, e1_nonzero] >= gap[positions, E2, e2_nonzero]
+        two_e1 = np.where(both_zero & move_e1, e1_nonzero, e1)
+        two_e2 = np.where(both_zero & ~move_e1, e2_nonzero, e2)
+        chosen_e1 = np.stack([e1_moved, e1_moved, two_e1])  # (3, L) for u = one-sided, symmetric, two-sided
+        chosen_e2 = np.stack([e2, e2, two_e2])
+        score = (gap[:, U, :TWO_SIDES + 1].T + gap[positions, E1, chosen_e1] + gap[positions, E2, chosen_e2])
+        u = score.argmax(0)  # (L,)
+        return np.stack([u, chosen_e1[u, positions], chosen_e2[u, positions]])
+
+    def row(self, j: int, command: int, first_extrusion: bool, forbidden: Sequence[Tuple[int, int]]
             ) -> Tuple[np.ndarray, float]:
-        """The best row for ``command`` at position j given ``state``, and its argument regret."""
-        used = _USED[command]
-        args = np.where(used, self.best[j], PAD_VAL)
-        if command in _CURVES:
-            args[X], args[Y] = self.end_point(j, forbidden)
-        elif command == EXT_IDX:
-            if state.n_extrusions == 0:
-                first_ops = list(FIRST_EXTRUSION_OPERATIONS)
-                args[B] = first_ops[int(self.logp[j, B, first_ops].argmax())]
-            args[U], args[E1], args[E2] = self.extent(j)
-        chosen = self.logp[j, np.flatnonzero(used), args[used]].sum()
-        regret = chosen - self.unconstrained[j, used].sum()
-        return np.concatenate([[command], args]).astype(np.int64), float(regret)
+        """The best row (17,) for ``command`` at position j and its argument regret (<= 0)."""
+        if command == EXT_IDX and first_extrusion:
+            return self.first_ext_rows[j], self.first_ext_regret[j]
+        row, regret = self.rows[command, j], self.regret[command][j]
+        if command in _CURVES and forbidden:
+            k = next(k for k, pair in enumerate(self.pairs[j]) if pair not in forbidden)
+            if k:
+                row = row.copy()
+                row[1 + X], row[1 + Y] = self.pairs[j][k]
+                regret += self.pair_regret[j][k]
+        return row, regret
 
 
 @dataclass(frozen=True)
@@ -379,25 +400,25 @@ def _end_point(row: np.ndarray) -> Tuple[int, int]:
     return int(row[1 + X]), int(row[1 + Y])
 
 
-def _expand(beam: _Beam, j: int, budget: int, command_regret: np.ndarray, tables: _ArgumentTables
-            ) -> List[_Beam]:
+def _expand(beam: _Beam, j: int, budget: int, commands_by_probability: List[int], command_regret: List[float],
+            tables: _RowTables) -> List[_Beam]:
     """Every allowed continuation of ``beam`` at position j that can still finish in ``budget`` rows."""
     state = beam.state
+    first_extrusion = state.n_extrusions == 0
     out = []
-    for command in np.argsort(-command_regret[j], kind="stable"):  # most probable first
-        command = int(command)
+    for command in commands_by_probability:
         if state.command_rule(command) is not None:
             continue
         continues_loop = command in _CURVES and state.n_curves > 0
         forbidden = [state.last_end] if continues_loop else []
-        options = [tables.row(j, command, state, forbidden)]
+        options = [tables.row(j, command, first_extrusion, forbidden)]
         if continues_loop and _end_point(options[0][0]) == state.first_end:
             # Ending on e_1 keeps the loop from closing here: also offer the best end elsewhere.
-            options.append(tables.row(j, command, state, forbidden + [state.first_end]))
+            options.append(tables.row(j, command, first_extrusion, forbidden + [state.first_end]))
         for row, arg_regret in options:
             following = state.advance(command, _end_point(row))
             if j + 1 + following.rows_to_finish() <= budget:
-                out.append(_Beam(following, beam.score + command_regret[j, command] + arg_regret, beam.rows + (row,)))
+                out.append(_Beam(following, beam.score + command_regret[command] + arg_regret, beam.rows + (row,)))
     return out
 
 
@@ -421,9 +442,10 @@ def constrained_decode(command_logits: Any, args_logits: Any, beam_size: int = 8
         raise ValueError(f"{budget} positions cannot hold a program (at least {GrammarState().rows_to_finish()})")
     if not (np.isfinite(cmd).all() and np.isfinite(args).all()):
         raise ValueError("logits contain NaN or inf")
-    command_lp = _log_softmax(cmd)
-    command_regret = command_lp - command_lp.max(-1, keepdims=True)  # (L, 6), <= 0
-    tables = _ArgumentTables(args)
+    command_regret = cmd.astype(np.float64) - cmd.max(-1, keepdims=True)  # (L, 6): log p - max log p
+    by_probability = np.argsort(-command_regret, axis=-1, kind="stable").tolist()
+    command_regret = command_regret.tolist()
+    tables = _RowTables(args[:budget])
     beams = [_Beam(GrammarState(), 0.0, ())]
     for j in range(budget):
         candidates: List[_Beam] = []
@@ -431,7 +453,7 @@ def constrained_decode(command_logits: Any, args_logits: Any, beam_size: int = 8
             if beam.state.phase is Phase.FINISHED:
                 candidates.append(beam)
             else:
-                candidates += _expand(beam, j, budget, command_regret, tables)
+                candidates += _expand(beam, j, budget, by_probability[j], command_regret[j], tables)
         # sorted() is stable: on equal scores the earlier (more probable command) candidate wins.
         beams = sorted(candidates, key=lambda b: -b.score)[:beam_size]
         if all(b.state.phase is Phase.FINISHED for b in beams):
