@@ -45,6 +45,7 @@ from cadrecon.cad import constants as C
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, CurveGeom, ExtrudeGeom, LineGeom, PlaneGeom, ProgramGeom
 
 T = TypeVar("T")
+ShapeT = TypeVar("ShapeT", bound=TopoDS_Shape)
 
 
 class KernelError(ValueError):
@@ -99,6 +100,15 @@ def occt_call(what: str, call: Callable[[], T]) -> T:
     except Exception as exc:  # noqa: BLE001 - see docstring
         message = str(exc).strip()
         raise KernelError(f"{what}: {type(exc).__name__}{': ' + message if message else ''}") from exc
+
+
+def _shape(what: str, call: Callable[[], ShapeT]) -> ShapeT:
+    """``occt_call`` for a call returning a shape: a null shape (some failed OCCT algorithms
+    return one instead of raising) is an error too."""
+    shape = occt_call(what, call)
+    if shape.IsNull():
+        raise KernelError(f"{what}: OCCT returned a null shape")
+    return shape
 
 
 def _point(plane: PlaneGeom, uv: np.ndarray) -> gp_Pnt:
@@ -210,7 +220,7 @@ def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
             builder.Add(TopoDS.Wire_s(hole.Reversed()))
         return builder.Face()
 
-    face = occt_call(f"{where}: face", make_face)
+    face = _shape(f"{where}: face", make_face)
 
     def make_prisms() -> TopoDS_Shape:
         normal = gp_Vec(_direction(plane.normal))
@@ -223,7 +233,7 @@ def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
             body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, backward).Shape()).Shape()
         return body
 
-    return _Extrusion(solid=occt_call(f"{where}: extrude", make_prisms),
+    return _Extrusion(solid=_shape(f"{where}: extrude", make_prisms),
                       open_loops=[j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)],
                       face_statuses=_face_statuses(face))
 
@@ -281,8 +291,8 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
             body = extrusion.solid
         else:
             boolean, base, tool = _BOOLEANS[extrude.operation], body, extrusion.solid
-            body = occt_call(f"{where}: {C.EXTRUDE_OPERATIONS[extrude.operation]} boolean",
-                             lambda: boolean(base, tool).Shape())
+            body = _shape(f"{where}: {C.EXTRUDE_OPERATIONS[extrude.operation]} boolean",
+                          lambda: boolean(base, tool).Shape())
     assert body is not None
     n_solids = count_solids(body)
     valid = is_valid(body)
