@@ -42,22 +42,15 @@ from OCP.TopoDS import TopoDS, TopoDS_Edge, TopoDS_Face, TopoDS_Shape, TopoDS_Wi
 from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Vec
 
 from cadrecon.cad import constants as C
+from cadrecon.cad.errors import CadError
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, CurveGeom, ExtrudeGeom, LineGeom, PlaneGeom, ProgramGeom
 
 T = TypeVar("T")
 ShapeT = TypeVar("ShapeT", bound=TopoDS_Shape)
 
 
-class KernelError(ValueError):
-    """A program that the kernel cannot turn into a solid; ``reason`` says where and why.
-
-    Subclasses ``ValueError`` because ``cadrecon/cad/errors.py`` (the representation's
-    ``CadError``) did not exist yet when the kernel was written.
-    """
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason
+class KernelError(CadError):
+    """A program that the kernel cannot turn into a solid; ``reason`` says where and why."""
 
 
 class InvalidSolidError(KernelError):

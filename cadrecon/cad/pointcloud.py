@@ -15,19 +15,13 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from cadrecon.cad.errors import CadError
+
 NORMALIZE_ABOVE = 2.0  # evaluate_ae_cd.py rescales a prediction only when max |coord| exceeds this
 
 
-class PointCloudError(ValueError):
-    """A point cloud file or array that cannot be used (unreadable, wrong shape, empty).
-
-    Subclasses ``ValueError`` with a ``reason`` like the kernel's errors; kept free of the kernel
-    so that evaluation code does not import OpenCASCADE.
-    """
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason
+class PointCloudError(CadError):
+    """A point cloud file or array that cannot be used (unreadable, wrong shape, empty)."""
 
 
 def _as_points(points: np.ndarray, what: str) -> np.ndarray:

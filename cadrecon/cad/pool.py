@@ -56,8 +56,8 @@ class TaskResult:
 
 
 def _error_reason(exc: BaseException) -> str:
-    reason = getattr(exc, "reason", None) or str(exc)
-    return f"{type(exc).__name__}: {reason}" if reason else type(exc).__name__
+    message = str(exc)
+    return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
 
 
 def _worker_main(conn: Connection) -> None:
