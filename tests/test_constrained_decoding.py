@@ -227,6 +227,19 @@ def test_argument_rules_take_the_next_best_code() -> None:
     assert np.array_equal(constrained_decode(cmd, args), target)
 
 
+def test_tied_logits_still_avoid_zero_length_curves() -> None:
+    # bf16 network outputs tie often: x = 160 and 170 tie at row 3, y = 200 wins, so the argmax
+    # end point (160, 200) is row 2's end, while the tied (170, 200) costs nothing.
+    target = program(SOL, row(LINE_IDX, x=200, y=128), row(LINE_IDX, x=160, y=200), row(LINE_IDX, x=170, y=200),
+                     ext(), EOS)
+    cmd, args = logits_with_argmax(target, seed=6)
+    x = ARG_NAMES.index("x")
+    args[3, x, 160] = args[3, x, 170]
+    assert "zero_length_curve" in rule_names(truncate_at_eos(argmax_decode(cmd, args)))
+    for beam_size in (1, 4):
+        assert np.array_equal(constrained_decode(cmd, args, beam_size=beam_size), target)
+
+
 def test_accepts_torch_tensors_and_checks_inputs() -> None:
     cmd, args = random_logits(0, 1.0)
     out = constrained_decode(torch.from_numpy(cmd).to(torch.bfloat16), torch.from_numpy(args).float())

@@ -392,10 +392,12 @@ def perturb_adapters(module: nn.Module) -> None:
 def test_finetuning_modes_on_a_stand_in() -> None:
     torch.manual_seed(0)
     x = torch.randn(2, 5, 8)
+    total = parameter_counts(StandInBackbone())["total"]
+    assert parameter_counts(apply_finetuning(StandInBackbone(), "frozen")) == {"trainable": 0, "total": total}
     backbone = StandInBackbone()
-    total = parameter_counts(backbone)["total"]
-    assert parameter_counts(apply_finetuning(backbone, "frozen")) == {"trainable": 0, "total": total}
-    assert parameter_counts(apply_finetuning(backbone, "full")) == {"trainable": total, "total": total}
+    backbone.camera_token.requires_grad_(False)  # frozen by the backbone's own design
+    assert parameter_counts(apply_finetuning(backbone, "full")) == {"trainable": total - 8, "total": total}
+    backbone.camera_token.requires_grad_(True)
     keys = set(backbone.state_dict())
     before = backbone(x)
     apply_finetuning(backbone, "lora", rank=4)

@@ -101,6 +101,11 @@ _USED = CMD_ARGS_MASK.astype(bool)  # (6, 16)
 _CURVES = (LINE_IDX, ARC_IDX)
 
 
+def _end_point(row: np.ndarray) -> Tuple[int, int]:
+    """(x, y) of a row: a line's or arc's end point."""
+    return int(row[1 + X]), int(row[1 + Y])
+
+
 @dataclass(frozen=True)
 class Violation:
     """One broken rule of a program: ``rule`` is a stable identifier, ``row`` the 0-based row."""
@@ -380,12 +385,11 @@ class _RowTables:
         if command == EXT_IDX and first_extrusion:
             return self.first_ext_rows[j], self.first_ext_regret[j]
         row, regret = self.rows[command, j], self.regret[command][j]
-        if command in _CURVES and forbidden:
+        if command in _CURVES and _end_point(row) in forbidden:  # the row holds the argmax (x, y)
             k = next(k for k, pair in enumerate(self.pairs[j]) if pair not in forbidden)
-            if k:
-                row = row.copy()
-                row[1 + X], row[1 + Y] = self.pairs[j][k]
-                regret += self.pair_regret[j][k]
+            row = row.copy()
+            row[1 + X], row[1 + Y] = self.pairs[j][k]
+            regret += self.pair_regret[j][k]
         return row, regret
 
 
@@ -394,10 +398,6 @@ class _Beam:
     state: GrammarState
     score: float  # total regret so far (<= 0)
     rows: Tuple[np.ndarray, ...]
-
-
-def _end_point(row: np.ndarray) -> Tuple[int, int]:
-    return int(row[1 + X]), int(row[1 + Y])
 
 
 def _expand(beam: _Beam, j: int, budget: int, commands_by_probability: List[int], command_regret: List[float],

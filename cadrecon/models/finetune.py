@@ -5,8 +5,12 @@
   attention ``qkv``/``proj`` and MLP ``fc1``/``fc2`` of ``frame_blocks``, ``global_blocks`` and the
   DINOv2 patch embed's ``blocks`` (peft matches a name or a ``.name`` suffix; a single string is a
   full-match regex, e.g. ``r".*(frame|global)_blocks\\.\\d+\\.attn\\.(qkv|proj)"``).
-* ``full``: every backbone parameter trains (the paper's SFT).
+* ``full``: the backbone trains as it is built (the paper's SFT): every parameter except those
+  the backbone itself freezes (VGGT's unused DINOv2 ``mask_token``, which would otherwise never
+  get a gradient, an error under DDP).
 * ``frozen``: no backbone parameter trains.
+
+Apply a mode once, to a freshly built (or loaded) backbone.
 
 The camera encoder/decoder, aggregator and sequence decoder always train; pass only the
 backbone here (peft freezes every non-adapter parameter of the module it is given). Load
@@ -35,9 +39,7 @@ def apply_finetuning(backbone: nn.Module, mode: FinetuneMode = "lora", rank: int
     LoRA: ``rank`` r, scaling ``alpha / r`` (``alpha`` None: alpha = r, scaling 1), ``dropout`` on
     the adapter input. The adapters start at zero, so the output is unchanged until training.
     """
-    if mode == "full":
-        backbone.requires_grad_(True)
-    elif mode == "frozen":
+    if mode == "frozen":
         backbone.requires_grad_(False)
     elif mode == "lora":
         from peft import LoraConfig, inject_adapter_in_model  # peft imports transformers: seconds
@@ -48,7 +50,7 @@ def apply_finetuning(backbone: nn.Module, mode: FinetuneMode = "lora", rank: int
         config = LoraConfig(r=rank, lora_alpha=rank if alpha is None else alpha, lora_dropout=dropout,
                             target_modules=targets)
         inject_adapter_in_model(config, backbone)
-    else:
+    elif mode != "full":  # full: the backbone trains as built
         raise ValueError(f"fine-tuning mode must be 'lora', 'full' or 'frozen', got {mode!r}")
     return backbone
 
