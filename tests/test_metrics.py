@@ -251,16 +251,17 @@ def _results(metrics) -> dict[str, np.ndarray]:
     return flat
 
 
-def _ddp_worker(rank: int, world: int, port: int, parts, out_dir: str) -> None:
+def _ddp_worker(rank: int, world: int, port: int, cases, out_dir: str) -> None:
     torch.set_num_threads(1)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world, timeout=timedelta(seconds=120))
     try:
-        metrics = _metric_set()
-        _feed(metrics, *parts[rank])
-        results = _results(metrics)  # compute() syncs every state across the ranks
-        if rank == 0:
-            np.savez(Path(out_dir) / "ddp.npz", **results)
+        for case, parts in cases.items():  # one process group for every split: start-up dominates
+            metrics = _metric_set()
+            _feed(metrics, *parts[rank])
+            results = _results(metrics)  # compute() syncs every state across the ranks
+            if rank == 0:
+                np.savez(Path(out_dir) / f"{case}.npz", **results)
     finally:
         torch.distributed.destroy_process_group()
 
@@ -272,24 +273,23 @@ def _free_port() -> int:
 
 
 @pytest.mark.ddp
-@pytest.mark.parametrize("split", [4, 1], ids=["halves", "uneven"])
-def test_ddp_two_processes_equal_one(deepcad_fixtures: Path, tmp_path: Path, split: int) -> None:
+def test_ddp_two_processes_equal_one(deepcad_fixtures: Path, tmp_path: Path) -> None:
     outs, gts = read_result_pairs(deepcad_fixtures / "eval" / "noisy")
     rng = np.random.default_rng(0)
     distances = rng.gamma(2.0, 1e-3, size=23)
     invalid = rng.random(30) < 0.2
-    cd_split = 12 if split == 4 else 0  # uneven: rank 0 has no valid shape at all
-    parts = [
-        (outs[:split], gts[:split], distances[:cd_split], invalid[:split * 4]),
-        (outs[split:], gts[split:], distances[cd_split:], invalid[split * 4:]),
-    ]
+    # (shapes, Chamfer distances, invalid flags) on rank 0; rank 1 gets the rest.
+    splits = {"halves": (4, 12, 16), "uneven": (1, 0, 4)}  # uneven: rank 0 has no valid shape at all
+    cases = {case: [(outs[:n], gts[:n], distances[:n_cd], invalid[:n_inv]),
+                    (outs[n:], gts[n:], distances[n_cd:], invalid[n_inv:])]
+             for case, (n, n_cd, n_inv) in splits.items()}
     single = _metric_set()
     _feed(single, outs, gts, distances, invalid)
     expected = _results(single)
 
     import torch.multiprocessing as mp
 
-    context = mp.start_processes(_ddp_worker, args=(2, _free_port(), parts, str(tmp_path)), nprocs=2,
+    context = mp.start_processes(_ddp_worker, args=(2, _free_port(), cases, str(tmp_path)), nprocs=2,
                                  join=False, start_method="spawn")
     deadline = time.monotonic() + 240  # a hang guard; a normal run takes seconds
     while not context.join(timeout=1):
@@ -297,7 +297,8 @@ def test_ddp_two_processes_equal_one(deepcad_fixtures: Path, tmp_path: Path, spl
             for process in context.processes:
                 process.kill()
             pytest.fail("2-process DDP run did not finish within 240 s")
-    got = dict(np.load(tmp_path / "ddp.npz"))
-    assert sorted(got) == sorted(expected)
-    for key, value in expected.items():
-        np.testing.assert_allclose(got[key], value, rtol=1e-12, atol=0, equal_nan=True, err_msg=key)
+    for case in cases:
+        got = dict(np.load(tmp_path / f"{case}.npz"))
+        assert sorted(got) == sorted(expected)
+        for key, value in expected.items():
+            np.testing.assert_allclose(got[key], value, rtol=1e-12, atol=0, equal_nan=True, err_msg=f"{case}: {key}")
