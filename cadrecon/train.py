@@ -30,7 +30,10 @@ class ExactResume(Callback):
     """
 
     def state_dict(self) -> Dict[str, Any]:
-        state = {"python": random.getstate(), "numpy": np.random.get_state(),
+        # numpy's key array is stored as a list: checkpoints must load with weights_only=True,
+        # which refuses numpy objects.
+        name, key, position, has_gauss, cached_gaussian = np.random.get_state()
+        state = {"python": random.getstate(), "numpy": [name, key.tolist(), position, has_gauss, cached_gaussian],
                  "torch": torch.get_rng_state()}
         if torch.cuda.is_available():
             state["cuda"] = torch.cuda.get_rng_state_all()
@@ -38,7 +41,8 @@ class ExactResume(Callback):
 
     def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
         random.setstate(state_dict["python"])
-        np.random.set_state(state_dict["numpy"])
+        name, key, position, has_gauss, cached_gaussian = state_dict["numpy"]
+        np.random.set_state((name, np.asarray(key, dtype=np.uint32), position, has_gauss, cached_gaussian))
         torch.set_rng_state(state_dict["torch"])
         if "cuda" in state_dict and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state_dict["cuda"])
