@@ -71,11 +71,9 @@ from cadrecon.cad.constants import (
     N_ARGS,
     N_COMMANDS,
     NEW_BODY,
-    ONE_SIDE,
     PAD_VAL,
     ROW_WIDTH,
     SOL_IDX,
-    SYMMETRIC,
     TWO_SIDES,
 )
 
