@@ -21,6 +21,9 @@ from cadrecon.cad.geometry import ProgramGeom
 from cadrecon.cad.sequence import CADSequence
 
 REPORT_NAME = "report.json"
+SYNTH_SUMMARY_NAME = "synth.json"
+# Files cadrecon writes beside programs; ``stats`` does not read them as programs in a folder.
+_NOT_PROGRAMS = (REPORT_NAME, SYNTH_SUMMARY_NAME, "manifest.json")
 VECTOR_SUFFIXES = (".npy", ".h5")
 BUILD_SUFFIXES = (".json",) + VECTOR_SUFFIXES
 POINTS_SUFFIX = "_points.ply"  # surface samples: DeepCAD's point-cloud PLY (float32 vertices)
@@ -209,6 +212,104 @@ def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 
     return report
 
 
+def _write_previews(programs: Sequence[Tuple[str, np.ndarray]], folder: Path, size: int = 256) -> str:
+    """``folder/<name>.png``: two shaded views (from above and from below) of each program's solid;
+    returns the renderer used (EGL, or the ray caster where EGL is missing)."""
+    from PIL import Image
+
+    from cadrecon.cad.kernel import build_solid
+    from cadrecon.cad.mesh import FINE_TESSELLATION, tessellate
+    from cadrecon.render import build_renderer
+    from cadrecon.render.cameras import bounding_sphere, intrinsics_from_fov, look_at
+
+    folder.mkdir(parents=True, exist_ok=True)
+    renderer = build_renderer("egl")
+    fov_deg, used = 30.0, "none"
+    views = np.radians([[35.0, 30.0], [215.0, -30.0]])  # (azimuth, elevation) per view
+    directions = np.stack([np.cos(views[:, 0]) * np.cos(views[:, 1]), np.sin(views[:, 0]) * np.cos(views[:, 1]),
+                           np.sin(views[:, 1])], axis=-1)  # (2, 3)
+    for name, vec in programs:
+        mesh = tessellate(build_solid(CADSequence.from_vector(vec).to_geometry()).shape, FINE_TESSELLATION)
+        center, radius = bounding_sphere(mesh.vertices)
+        eyes = center + directions * radius / np.sin(np.radians(fov_deg) / 2)  # the sphere fills the view
+        intrinsics = np.repeat(intrinsics_from_fov(fov_deg, (size, size))[None], len(eyes), axis=0)
+        result = renderer.render(mesh, intrinsics, look_at(eyes, center), (size, size))
+        Image.fromarray(np.concatenate(list(result.rgb), axis=1)).save(folder / f"{name}.png")
+        used = result.renderer
+    return used
+
+
+def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int = 2, previews: int = 0) -> Report:
+    """Synthetic programs -> ``OUT/<name>.npy`` (+ ``OUT/report.json``, ``OUT/synth.json``).
+
+    N programs of the stream of SEED (ids ``synth/SSSS_IIIIIIII``, files named by the last part)
+    from the generator PRESET of :mod:`cadrecon.cad.synth`, drawn in WORKERS processes; each one
+    was checked to build into one valid solid. The report records per id the feature of each
+    extrusion and the draws rejected before it; synth.json the configuration and the statistics of
+    the set. PREVIEWS: PNG renders of the first PREVIEWS programs in ``OUT/previews/``.
+    """
+    from cadrecon.cad.stats import format_stats, program_stats
+    from cadrecon.cad.synth import SynthConfig, synthesize_many
+
+    if n < 1 or previews < 0:
+        raise ValueError(f"need n >= 1 and previews >= 0, got n={n}, previews={previews}")
+    config = SynthConfig.preset(preset)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report: Report = {}
+    programs: List[Tuple[str, np.ndarray]] = []
+    for program in _progress(synthesize_many(n, seed, config, workers=workers), n, "synth"):
+        name = id_file_name(program.id)
+        np.save(out_dir / f"{name}.npy", program.vector)
+        programs.append((name, program.vector))
+        report[program.id] = _entry("ok", rows=len(program.vector), features=program.features,
+                                    attempts=program.attempts, rejected=program.rejections)
+    _write_report(out_dir, report)
+    statistics = program_stats(vec for _, vec in programs)
+    summary = {"n": n, "seed": seed, "preset": preset, "config": config.to_dict(), "stats": statistics}
+    if previews:
+        summary["previews_renderer"] = _write_previews(programs[:previews], out_dir / "previews")
+    with open(out_dir / SYNTH_SUMMARY_NAME, "w") as fp:
+        json.dump(summary, fp, indent=1)
+    print(format_stats([(f"synth {preset} seed {seed}", statistics)]))
+    print(f"synth: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
+    return report
+
+
+def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = False, markdown: bool = False
+          ) -> Dict[str, object]:
+    """Statistics of CAD programs: commands, curve types, loops per profile, curves per loop,
+    extrusions per model, booleans, extent types, sequence lengths.
+
+    SRC: .npy or .h5 vectors, DeepCAD json (vectorized as json2vec does; the ones it rejects or
+    cannot convert are counted, not read) and folders (searched recursively; ``report.json`` and
+    ``synth.json`` and ``manifest.json`` there are reports, not programs). Prints a table, one column for all SRC or
+    one per SRC with PER_SOURCE, as markdown with MARKDOWN; JSON_PATH: write the statistics and
+    every file that gave no program, with its reason.
+    """
+    from cadrecon.cad.stats import format_stats, program_stats, read_vectors
+
+    columns: List[Tuple[str, Dict[str, object]]] = []
+    problems: Dict[str, Dict[str, Optional[str]]] = {}
+    groups = [[entry] for entry in src] if per_source else [src]
+    for group in groups:
+        paths = [p for entry in group for p in find_sources([entry], BUILD_SUFFIXES)
+                 if Path(entry).is_file() or p.name not in _NOT_PROGRAMS]
+        vectors, unread = read_vectors(_progress(paths, len(paths), "stats"))
+        problems.update(unread)
+        statistics = program_stats(vectors)
+        statistics["files_without_program"] = {status: sum(1 for p in unread.values() if p["status"] == status)
+                                               for status in ("rejected", "failed")}
+        columns.append((", ".join(group), statistics))
+    print(format_stats(columns, markdown=markdown))
+    result: Dict[str, object] = {"sets": {name: statistics for name, statistics in columns}, "problems": problems}
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        with open(json_path, "w") as fp:
+            json.dump(result, fp, indent=1)
+    return result
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add this group's commands to ``cadrecon cad``."""
     parser = subparsers.add_parser("vectorize", help="DeepCAD json -> OUT/<id>.npy (+ OUT/report.json)",
@@ -230,3 +331,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per model (default: %(default)s)")
     parser.set_defaults(run=build)
+
+    parser = subparsers.add_parser("synth", help="synthetic programs -> OUT/<name>.npy (+ report, previews)",
+                                   description=synth.__doc__)
+    parser.add_argument("-n", type=int, required=True, help="number of programs")
+    parser.add_argument("--seed", type=int, default=0, help="stream seed (default: %(default)s)")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("--preset", default="default", help="generator preset: default, quickstart (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+    parser.add_argument("--previews", type=int, nargs="?", const=16, default=0,
+                        help="PNG renders of the first N programs (16 without N; default: none)")
+    parser.set_defaults(run=synth)
+
+    parser = subparsers.add_parser("stats", help="distributions of commands, loops, extrusions, booleans, ...",
+                                   description=stats.__doc__)
+    parser.add_argument("src", nargs="+", help="npy/h5/json files or folders (searched recursively)")
+    parser.add_argument("--json", dest="json_path", default=None, help="write the statistics as JSON to this file")
+    parser.add_argument("--per-source", action="store_true", help="one table column per SRC")
+    parser.add_argument("--markdown", action="store_true", help="print the table as markdown")
+    parser.set_defaults(run=stats)
