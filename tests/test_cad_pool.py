@@ -7,6 +7,9 @@ import ctypes
 import math
 import operator
 import os
+import subprocess
+import sys
+import threading
 import time
 from functools import partial
 
@@ -18,7 +21,9 @@ from hypothesis import strategies as st
 from cadrecon.cad import constants as C
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, ExtrudeGeom, LineGeom, PlaneGeom
 from cadrecon.cad.mesh import BuildJob
-from cadrecon.cad.pool import CRASHED, FAILED, OK, TIMEOUT, WorkerPool, WorkerStartError, build_many
+from cadrecon.cad.pool import (CRASHED, FAILED, OK, TIMEOUT, WorkerPool, WorkerStartError, build_many,
+                               default_start_method)
+from conftest import ROOT
 
 # Tasks are stdlib calls run by ``operator.call``: workers unpickle them without importing this
 # module (and hypothesis), so a replacement worker is ready in milliseconds.
@@ -38,9 +43,10 @@ def pool():
         yield shared
 
 
-def test_hang_and_crashes_cost_one_task_each():
+@pytest.mark.parametrize("start_method", ["fork", "forkserver"])
+def test_hang_and_crashes_cost_one_task_each(start_method):
     items = [square(0), square(1), HANG, square(2), EXIT, square(3), SEGFAULT, square(4), RAISE, square(5)]
-    results = build_many(items, operator.call, workers=2, timeout_s=1.0, chunk_size=1)
+    results = build_many(items, operator.call, workers=2, timeout_s=1.0, chunk_size=1, start_method=start_method)
     assert [r.index for r in results] == list(range(len(items)))
     hang, crash, segfault, error = (results[items.index(task)] for task in (HANG, EXIT, SEGFAULT, RAISE))
     assert hang.status == TIMEOUT and hang.reason == "no result within 1 s"
@@ -65,6 +71,52 @@ def test_a_pool_is_reusable_and_recycles_workers():
         second = list(recycling.imap_unordered(operator.call, [square(7)]))
     assert len({r.value for r in first}) == 3  # six tasks, a fresh worker every two
     assert second[0].value == 49
+
+
+def test_fork_is_the_default_only_without_other_threads():
+    assert default_start_method() == ("forkserver" if "torch" in sys.modules else "fork")
+    stop = threading.Event()
+    thread = threading.Thread(target=stop.wait)
+    thread.start()
+    try:
+        assert default_start_method() == "forkserver"
+    finally:
+        stop.set()
+        thread.join()
+
+
+ORPHAN_SCRIPT = """
+import operator, os, sys, time
+from cadrecon.cad.pool import WorkerPool
+if __name__ == "__main__":
+    pool = WorkerPool(workers=2, timeout_s=10.0)
+    pids = {r.value for r in pool.imap_unordered(operator.call, [os.getpid] * 8, chunk_size=1)}
+    print(" ".join(map(str, pids)), flush=True)
+    time.sleep(60)
+"""
+
+
+def test_workers_exit_when_the_pool_process_is_killed(tmp_path):
+    script = tmp_path / "orphans.py"
+    script.write_text(ORPHAN_SCRIPT)
+    owner = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
+    worker_pids = [int(pid) for pid in owner.stdout.readline().split()]
+    assert len(worker_pids) == 2
+    owner.kill()  # no clean-up code runs
+    owner.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(pid) for pid in worker_pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in worker_pids)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 class DiesWhenUnpickled:

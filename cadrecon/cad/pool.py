@@ -9,19 +9,25 @@ does not stretch the timeout). A worker past its deadline is killed and its task
 ``crashed``. In both cases the rest of its chunk goes back to the queue and a fresh worker takes
 its place.
 
-Start method: ``forkserver`` with the kernel modules preloaded in the server. Measured on the
-2-core machine (``benchmarks/bench_kernel.py --start-methods``): a ``spawn`` worker re-imports
-OCP/trimesh (about 2 s before its first task, and again for every replacement after a crash);
-``fork`` and a preloaded ``forkserver`` start a worker in milliseconds once the modules are
-loaded. Forkserver keeps that speed but forks from a clean single-threaded server instead of the
-caller, which may hold threads (torch's pool, OCCT's parallel mesher, loggers) whose locks a
-forked child would inherit locked, and whose memory (a training process) it would copy.
+Start method (``default_start_method``): ``fork``, unless the caller is a process in which fork
+is unsafe, then ``forkserver``. Measured on the 2-core machine (``benchmarks/bench_kernel.py``,
+``benchmarks/results/kernel.md``), from pool creation in a process that has imported the kernel:
+fork gives the first result after about 0.1 s, because workers inherit the loaded OCP, trimesh
+and representation modules; forkserver and spawn need 8-10 s under load (the server or every
+worker imports them again, and each worker re-runs the caller's main module), which is most of
+a 300-program ``cadrecon cad build``. Fork is unsafe where other threads may hold locks the child
+would inherit locked: Python threads (logging, queues) and torch (its OpenMP pool and CUDA state
+do not survive fork). numpy's OpenBLAS threads are fork-safe (atfork handlers), and the kernel
+never starts OCCT's thread pool (serial meshing, serial booleans).
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
+import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -30,12 +36,13 @@ from typing import Any, Callable, Deque, Dict, Iterable, Iterator, List, Optiona
 
 OK, FAILED, TIMEOUT, CRASHED = "ok", "failed", "timeout", "crashed"
 
-# Imported once in the fork server, so every worker starts with OCP, trimesh and the kernel loaded.
+# Imported once in a fork server, so that its workers start with OCP, trimesh and the kernel loaded.
 DEFAULT_PRELOAD = ("cadrecon.cad.kernel", "cadrecon.cad.mesh")
 # A worker's start-up and the loading of a chunk (re-importing the caller's main module and the
 # function's module, unpickling) are not a task's time: they have their own, generous limit.
 STARTUP_TIMEOUT_S = 300.0
 STARTED = "started"  # what a worker sends once it has loaded a chunk
+PARENT_CHECK_S = 1.0  # how often an idle worker checks that the pool's process still exists
 
 
 class WorkerStartError(RuntimeError):
@@ -60,10 +67,24 @@ def _error_reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
 
 
+def default_start_method() -> str:
+    """``fork`` where it is safe (see the module docstring), else ``forkserver``."""
+    if "fork" not in multiprocessing.get_all_start_methods() or "torch" in sys.modules \
+            or threading.active_count() > 1:
+        return "forkserver"
+    return "fork"
+
+
 def _worker_main(conn: Connection) -> None:
     # Ctrl-C goes to the whole process group; the parent handles it and kills the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Forked siblings hold copies of this pipe's other end, so a dead parent does not show as EOF:
+    # an idle worker watches for being re-parented instead.
+    parent = os.getppid()
     while True:
+        while not conn.poll(PARENT_CHECK_S):
+            if os.getppid() != parent:
+                return
         message = conn.recv()  # unpickling may import the function's module
         if message is None:
             return
@@ -130,12 +151,13 @@ class WorkerPool:
     paths). Keep one pool for several batches to pay the worker start-up once.
     """
 
-    def __init__(self, workers: int = 2, timeout_s: float = 60.0, start_method: str = "forkserver",
+    def __init__(self, workers: int = 2, timeout_s: float = 60.0, start_method: Optional[str] = None,
                  preload: Sequence[str] = DEFAULT_PRELOAD, max_tasks_per_worker: Optional[int] = None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        start_method = start_method or default_start_method()
         self.context = multiprocessing.get_context(start_method)
         if start_method == "forkserver":
             # Takes effect when this process starts its fork server, i.e. for its first pool.
