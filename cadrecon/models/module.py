@@ -213,13 +213,13 @@ class CadReconModule(pl.LightningModule):
 
     def decode(self, out: Mapping[str, Tensor]) -> List[np.ndarray]:
         """Logits -> one unpadded (N, 17) program per sample (constrained or argmax)."""
-        from cadrecon.cad.constrained import argmax_decode, constrained_decode
+        from cadrecon.cad.constrained import argmax_decode, constrained_decode, truncate_at_eos
 
         commands = out["command_logits"].detach().float().cpu().numpy()
         args = out["args_logits"].detach().float().cpu().numpy()
         if self.hparams.constrained_decoding:
             return [constrained_decode(c, a, beam_size=self.hparams.beam_size) for c, a in zip(commands, args)]
-        return [argmax_decode(c, a) for c, a in zip(commands, args)]
+        return [truncate_at_eos(argmax_decode(c, a)) for c, a in zip(commands, args)]
 
     def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> Dict[str, Any]:
         out = self(batch)
