@@ -101,7 +101,8 @@ class SynthConfig:
             random frame (half of its normals have x < 0). Features lie on planes parallel or,
             for axis-aligned bases, perpendicular to it.
         aspect: footprint minor side / major side.
-        thickness: base height / footprint major side (above 1 the height dominates).
+        thickness: base height / footprint major side, drawn log-uniformly (plates are common;
+            above 1 the height dominates).
         feature_scale: a feature's size / the size of the face region it is placed on.
         snap: design lengths are multiples of ``snap`` position codes (1/128 each), so sizes
             repeat across programs like a designer's round numbers.
@@ -406,30 +407,23 @@ class _Outlines:
             turn = cross2(array[i] - array[i - 1], array[(i + 1) % n] - array[i])
             radii.append(radius if turn > 0 else 0.0)
         loop = _rounded_polygon(points, radii)
-        # Sides: edges lying on the outline box, shortened by the fillets at their ends.
+        # Sides: the straight part of each edge on the outline box (the longest one per side);
+        # behind any of them lies at least the thinnest arm.
+        levels = {(0, -1): box.u0, (0, 1): box.u1, (1, -1): box.v0, (1, 1): box.v1}
         spans: Dict[Tuple[int, int], Tuple[float, float]] = {}
-        depths = {}
         for i in range(n):
             a, b = array[i], array[(i + 1) % n]
-            axis = 0 if a[0] == b[0] else 1  # the edge is at u = const (axis 0) or v = const
-            level = a[axis]
-            bounds = {(0, -1): box.u0, (0, 1): box.u1, (1, -1): box.v0, (1, 1): box.v1}
-            for sign in (-1, 1):
-                if level == bounds[(axis, sign)]:
-                    lo, hi = sorted((a[1 - axis], b[1 - axis]))
-                    lo += radii[i] if a[1 - axis] == lo else radii[(i + 1) % n]
-                    hi -= radii[(i + 1) % n] if b[1 - axis] == hi else radii[i]
-                    if (axis, sign) not in spans or hi - lo > spans[(axis, sign)][1] - spans[(axis, sign)][0]:
-                        spans[(axis, sign)] = (lo, hi)
-                        # the arm behind this edge bounds the material depth
-                        arm = min((arm for arm in arms if (arm.u0 if axis == 0 else arm.v0) <= level
-                                   <= (arm.u1 if axis == 0 else arm.v1)),
-                                  key=lambda arm: arm.width if axis == 0 else arm.height, default=box)
-                        depths[(axis, sign)] = arm.width if axis == 0 else arm.height
-        sides = [Side(axis, sign, {(0, -1): box.u0, (0, 1): box.u1, (1, -1): box.v0, (1, 1): box.v1}[(axis, sign)],
-                      lo, hi, depths[(axis, sign)]) for (axis, sign), (lo, hi) in spans.items() if hi > lo]
+            axis = 0 if a[0] == b[0] else 1  # the edge lies at u = const (axis 0) or v = const
+            direction = (b - a) / np.linalg.norm(b - a)
+            p, q = a + direction * radii[i], b - direction * radii[(i + 1) % n]
+            lo, hi = sorted((p[1 - axis], q[1 - axis]))
+            for key in ((axis, -1), (axis, 1)):
+                longest = spans.get(key)
+                if a[axis] == levels[key] and (longest is None or hi - lo > longest[1] - longest[0]):
+                    spans[key] = (lo, hi)
+        depth = (min(arm.width for arm in arms), min(arm.height for arm in arms))
         supports = [s for s in (arm.shrunk(radius) if radius > 0 else arm for arm in arms) if s is not None]
-        return Shape2D([loop], box, supports, sides)
+        return Shape2D([loop], box, supports, _box_sides(box, spans, depth))
 
     @staticmethod
     def _arm(box: Box, rng: np.random.Generator) -> Tuple[float, float]:
@@ -654,6 +648,7 @@ class _Designer:
         self.lo = np.full(3, np.inf)  # local bounding box of the material added so far
         self.hi = np.full(3, -np.inf)
         self.next_group = 0
+        self.target = 1  # extrusions to draw, set by draw()
 
     # ------------------------------------------------------------------ small helpers
     def snap(self, length: float, minimum: int = 1) -> float:
@@ -729,12 +724,13 @@ class _Designer:
                 return name, shape
         raise ProgramRejected(f"no outline of {sorted(weights)} suits a {box.width:.3f} x {box.height:.3f} footprint")
 
-    def feature_outline(self, region: Box, scale: Optional[float] = None, square: bool = False,
+    def feature_outline(self, region: Box, scale: Optional[float] = None,
                         center: Optional[np.ndarray] = None) -> Optional[Shape2D]:
-        """A feature's outline inside ``region``: its size a fraction of the region, snapped."""
+        """A feature's outline inside ``region``: its size a fraction of the region, snapped; centred
+        on ``center``, else on the region's centre or (40%) somewhere else inside it."""
         scale = self.uniform(self.cfg.feature_scale) if scale is None else scale
         name = _choice(self.rng, self.cfg.feature_shapes)
-        if square or name in ("circle", "polygon"):
+        if name in ("circle", "polygon"):
             side = self.snap(scale * min(region.width, region.height), minimum=2)
             width = height = side
         else:
@@ -787,8 +783,8 @@ class _Designer:
         center = inner.center
         reach = min(inner.width, inner.height) / 2 * math.sqrt(2)  # the incircle, inner is its square
         loops = list(shape.loops)
-        with_center = count == 1 or (count in (2, 4, 5) and self.rng.random() < 0.5) or count == 2
-        ring = count - int(with_center)
+        with_center = count == 1 or (count >= 3 and self.rng.random() < 0.5)
+        ring = count - int(with_center)  # a bolt circle of 2 or more holes
         central_r = 0.0
         if with_center:
             scale = 0.3 if ring else self.uniform((0.3, 0.8))
@@ -869,7 +865,7 @@ class _Designer:
         rng = self.rng
         self.base = self.draw_base_frame()
         aspect = self.uniform(self.cfg.aspect)
-        height = self.uniform(self.cfg.thickness)
+        height = math.exp(self.uniform(tuple(math.log(t) for t in self.cfg.thickness)))  # log-uniform: plates
         extent_type = self.extent_type()
         placements = ("centered", "corner", "centered_edge")
         placement = placements[int(rng.choice(3, p=[0.6, 0.25, 0.15]))]
@@ -922,13 +918,12 @@ class _Designer:
             raise ProgramRejected("the base body does not fit")
         thickness = w_hi - w_lo
         exact = self.base.exact
-        sharp_rectangle = name == "rectangle" and len(shape.loops[0]) == 4
-        bounds = shape.outline if sharp_rectangle else None
+        bounds = shape.outline if _is_rectangle(shape.loops[0]) else None
         for support in shape.supports:
             group = self.group()
             for sign, level in ((1, w_hi), (-1, w_lo)):
                 self.faces.append(_Face(2, sign, level, support, thickness, thickness, exact, group, bounds))
-        if exact and len(shape.loops) >= 1:
+        if exact:  # side faces take perpendicular sketch planes, exact only on an exact base
             for side in shape.sides:
                 through = shape.outline.width if side.axis == 0 else shape.outline.height
                 face = _Face(side.axis, side.sign, side.level, Box(side.lo, w_lo, side.hi, w_hi), side.depth,
@@ -957,7 +952,7 @@ class _Designer:
             frame = Frame.encode(*candidates[i])
             if frame.exact:
                 break
-        else:  # unreachable for an exact base: +-x and +-y normals always have exact frames
+        else:  # unreachable for an exact base: some x axis always gives an exact code
             raise ProgramRejected("no exact perpendicular sketch frame")
         face_axes = np.stack([local[a], local[b]])  # (2, 3) world directions of the face's in-plane axes
         matrix = np.round(np.stack([frame.x_axis, frame.y_axis]) @ face_axes.T)
@@ -1035,7 +1030,8 @@ class _Designer:
                 if hole is not None:
                     shape = Shape2D(shape.loops + [hole.loops[0]], shape.outline, [], shape.sides)
         room = HALF_CUBE - face.sign * face.level
-        height = self.snap(max(region.width, region.height) * self.uniform((0.2, 0.9)), minimum=2)
+        size = max(shape.outline.width, shape.outline.height)
+        height = self.snap(size * self.uniform((0.25, 1.5)), minimum=2)
         height = min(height, self.snap(room, minimum=0) if room > 0 else 0.0)
         if height < 2 * self.cfg.snap * TICK:
             return False
@@ -1053,9 +1049,10 @@ class _Designer:
             return False
         self.faces.remove(face)
         inverse = info[2].T
+        bounds = shape.outline.mapped(inverse) if len(shape.loops) == 1 and _is_rectangle(shape.loops[0]) else None
         for support in shape.supports:
             self.faces.append(_Face(face.axis, face.sign, face.level + face.sign * height, support.mapped(inverse),
-                                    height + face.depth, height + face.through, face.exact, face.group))
+                                    height + face.depth, height + face.through, face.exact, face.group, bounds))
         return True
 
     def cut(self, face: _Face, through: bool) -> bool:
@@ -1075,9 +1072,10 @@ class _Designer:
             return False
         extent_type, spec = plan[0], plan[1:]
         shapes = []
-        pattern = through and self.rng.random() < 0.3
-        if pattern:  # a pattern of equal holes, one cut each (one profile per extrusion, as DeepCAD)
-            count = int(self.rng.integers(2, 5))
+        room = self.target - len(self.steps)  # steps left to the drawn count
+        if through and room >= 2 and self.rng.random() < 0.3:
+            # A pattern of equal holes, one cut each (one profile per extrusion, as DeepCAD has them).
+            count = int(self.rng.integers(2, min(room, 4) + 1))
             r = self.snap(min(region.width, region.height) * self.uniform((0.08, 0.18)), minimum=1)
             inner = region.shrunk(r)
             if inner is None:
@@ -1200,20 +1198,22 @@ class _Designer:
         height_w = span_w[1] - span_w[0]
         group = self.group()
         for face_sign, level in ((1, span_w[1]), (-1, span_w[0])):
-            self.faces.append(_Face(2, face_sign, level, outer, height_w, height_w, self.base.exact, group,
-                                    outer if self.rng.random() < 0.5 else None))
+            self.faces.append(_Face(2, face_sign, level, outer, height_w, height_w, self.base.exact, group, outer))
         self.faces.append(_Face(axis, sign, far, Box(a, span_w[0], b, span_w[1]), length, length + (
             self.base_shape.outline.width if axis == 0 else self.base_shape.outline.height), False, self.group()))
         return True
 
     def trimmable(self) -> bool:
-        """Trims cut the corners of the body's bounding box: only where the base alone fills it."""
-        return bool(np.allclose(self.lo, self.base_box[0]) and np.allclose(self.hi, self.base_box[1]))
+        """Trims cut the corners of the body's bounding box: only where the base alone fills it, and
+        once (a second trim would find the corners gone)."""
+        untrimmed = all(step.operation != INTERSECT for step in self.steps)
+        return untrimmed and bool(np.allclose(self.lo, self.base_box[0]) and np.allclose(self.hi, self.base_box[1]))
 
     def round_trim(self) -> bool:
         """Intersect with a prism parallel to the base that covers the body but its corners: a
         circle around the footprint's centre, reaching past its sides and short of its corners."""
-        if not self.trimmable() or self.base_name not in _CORNERED:
+        sharp = not any(isinstance(curve, Arc) for curve in self.base_shape.loops[0])
+        if not self.trimmable() or self.base_name not in _CORNERED or not sharp:
             return False
         lo, hi = self.lo, self.hi
         half = (hi[:2] - lo[:2]) / 2
@@ -1268,19 +1268,17 @@ class _Designer:
                 loop = [_arc((view.u0, spring), (view.u1, spring), (uc, center_v), True),
                         _line((view.u1, spring), (view.u1, view.v1)), _line((view.u1, view.v1), (view.u0, view.v1)),
                         _line((view.u0, view.v1), (view.u0, spring))]
-        else:
-            corner = size + margin * (1 if kind == "chamfer" else 4)
-            radii = [0.0, 0.0, corner, corner] if top else [corner, corner, 0.0, 0.0]
-            if kind == "chamfer":
-                c = corner
-                u0, v0, u1, v1 = view.u0, view.v0, view.u1, view.v1
-                points = [(u0, v0), (u1, v0), (u1, v1 - c), (u1 - c, v1), (u0 + c, v1), (u0, v1 - c)] if top else \
-                    [(u0 + c, v0), (u1 - c, v0), (u1, v0 + c), (u1, v1), (u0, v1), (u0, v0 + c)]
-                loop = _rounded_polygon(points, [0] * 6)
-            else:
-                if 2 * corner > min(view.width, view.height):
-                    return False
-                loop = _rounded_polygon(view.corners(), radii)
+        elif kind == "chamfer":  # cut at 45 degrees, ``size`` into the body at its corners
+            c = size + margin
+            u0, v0, u1, v1 = view.u0, view.v0, view.u1, view.v1
+            points = [(u0, v0), (u1, v0), (u1, v1 - c), (u1 - c, v1), (u0 + c, v1), (u0, v1 - c)] if top else \
+                [(u0 + c, v0), (u1 - c, v0), (u1, v0 + c), (u1, v1), (u0, v1), (u0, v0 + c)]
+            loop = _rounded_polygon(points, [0] * 6)
+        else:  # rounded: a fillet this large passes inside the body's corner, not only the view's
+            radius = size + 4 * margin
+            if 2 * radius > min(view.width, view.height):
+                return False
+            loop = _rounded_polygon(view.corners(), [0.0, 0.0, radius, radius] if top else [radius, radius, 0.0, 0.0])
         frame, origin, matrix = self.placement(through_axis, lo[through_axis] - margin)
         loop_shape = Shape2D([loop], view, [], [])
         shape = _map_shape(loop_shape, matrix)
@@ -1303,9 +1301,9 @@ class _Designer:
     # --------------------------------------------------------------------------- drive
     def draw(self) -> List[_Step]:
         self.draw_base()
-        target = int(self.rng.integers(self.cfg.n_extrusions[0], self.cfg.n_extrusions[1] + 1))
+        self.target = int(self.rng.integers(self.cfg.n_extrusions[0], self.cfg.n_extrusions[1] + 1))
         tries = 0
-        while len(self.steps) < target and tries < 12:
+        while len(self.steps) < self.target and tries < 12:
             tries += 1
             operation = BOOLEAN_CODES[_choice(self.rng, self.cfg.booleans)]
             if operation in (JOIN, NEW_BODY):
@@ -1336,6 +1334,11 @@ class _Designer:
 
 # Base outlines with material in the corners of their bounding box (where a round trim cuts).
 _CORNERED = ("rectangle", "l_shape", "t_shape", "u_shape", "gable", "trapezoid")
+
+
+def _is_rectangle(loop: List[Curve]) -> bool:
+    """Four axis-parallel lines: a face whose edges a notch can cross."""
+    return len(loop) == 4 and all(isinstance(c, Line) and np.any(np.isclose(c.start, c.end)) for c in loop)
 
 
 def _inside(box: Box, outer: Box) -> bool:
