@@ -28,6 +28,7 @@ TOOL_GROUPS: Dict[str, tuple[str, str]] = {
 # single commands with their own parser: name -> (module exposing main(argv), summary)
 LEAF_COMMANDS: Dict[str, tuple[str, str]] = {
     "quickstart": ("cadrecon.quickstart", "the main job on the embedded synthetic benchmark, end to end"),
+    "reconstruct": ("cadrecon.reconstruct.pipeline", "your own object from images or a video -> program, STEP, STL"),
 }
 
 
