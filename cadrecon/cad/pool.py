@@ -209,9 +209,9 @@ class WorkerPool:
                         busy[worker.conn] = worker
                 now = time.monotonic()
                 wait_s = max(0.0, min(w.deadline for w in busy.values()) - now)
-                signalled = wait(list(busy) + [w.process.sentinel for w in busy.values()], timeout=wait_s)
+                wait(list(busy) + [w.process.sentinel for w in busy.values()], timeout=wait_s)
                 for worker in list(busy.values()):
-                    results, lost = self._collect(worker, signalled)
+                    results, lost = self._collect(worker)
                     for result in results:
                         remaining -= 1
                         yield result
@@ -236,26 +236,28 @@ class WorkerPool:
                     worker.kill()
                 self._workers = [w for w in self._workers if w not in busy.values()]
 
-    def _collect(self, worker: _Worker, signalled: List[Any]) -> Tuple[List[TaskResult], Optional[Tuple[str, str]]]:
+    def _collect(self, worker: _Worker) -> Tuple[List[TaskResult], Optional[Tuple[str, str]]]:
         """The answers ``worker`` has sent, and (status, reason) if it hung or died."""
+        # Liveness first: a worker may answer and then die; once it is dead, the pipe holds
+        # everything it ever sent.
+        dead = not worker.process.is_alive()
         results = []
-        if worker.conn in signalled or worker.process.sentinel in signalled:
-            try:
-                while worker.chunk and worker.conn.poll():
-                    message = worker.conn.recv()
-                    if message == STARTED:
-                        worker.started = True
-                        worker.deadline = time.monotonic() + self.timeout_s
-                        continue
-                    index, status, payload = message
-                    worker.chunk.popleft()
-                    worker.tasks_done += 1
+        try:
+            while worker.chunk and worker.conn.poll():
+                message = worker.conn.recv()
+                if message == STARTED:
+                    worker.started = True
                     worker.deadline = time.monotonic() + self.timeout_s
-                    results.append(TaskResult(index=index, status=status, value=payload if status == OK else None,
-                                              reason=None if status == OK else payload))
-            except (EOFError, OSError):
-                pass  # the pipe closed under us: the worker died, detected below
-        if worker.chunk and not worker.process.is_alive():
+                    continue
+                index, status, payload = message
+                worker.chunk.popleft()
+                worker.tasks_done += 1
+                worker.deadline = time.monotonic() + self.timeout_s
+                results.append(TaskResult(index=index, status=status, value=payload if status == OK else None,
+                                          reason=None if status == OK else payload))
+        except (EOFError, OSError):
+            dead = True  # the pipe closed under us: the worker is dying
+        if worker.chunk and dead:
             worker.process.join()
             if not worker.started:
                 raise WorkerStartError(f"a pool worker died before starting its tasks "
