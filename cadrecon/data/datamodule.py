@@ -45,13 +45,14 @@ class TrainStream(IterableDataset):
 
     def __init__(self, shards: SplitShards, batches_per_rank: int, batch_size: int,
                  views: Tuple[int, int], image_size: int, use_cameras: bool,
-                 shuffle_buffer: int, seed: int, lenient: bool) -> None:
+                 shuffle_buffer: int, seed: int, lenient: bool, rank: int = 0, world: int = 1) -> None:
         self.shards, self.batches_per_rank, self.batch_size = shards, batches_per_rank, batch_size
         self.views, self.image_size, self.use_cameras = views, image_size, use_cameras
         self.shuffle_buffer, self.seed, self.lenient = shuffle_buffer, seed, lenient
         self.epoch = 0  # set by EpochLoader before each pass
         self.skip_batches = 0
         self.skipped = SkippedShards(shards.paths)
+        self.rank, self.world = rank, world  # known in the rank's process, see current_reader_slot
 
     def __len__(self) -> int:
         return self.batches_per_rank
@@ -67,7 +68,7 @@ class TrainStream(IterableDataset):
         return self._batches(self.epoch, self.skip_batches)
 
     def _batches(self, epoch: int, skip_batches: int) -> Iterator[Dict[str, Any]]:
-        slot = current_reader_slot()
+        slot = current_reader_slot(self.rank, self.world)
         rng = np.random.default_rng([self.seed, epoch, slot.index, 1])
         stream = iter_train_samples(self.shards, slot, self.seed, epoch, self.lenient, self.skipped)
         buffer: List[Dict[str, Any]] = []
@@ -122,18 +123,20 @@ class EvalStream(IterableDataset):
 
     def __init__(self, shards: SplitShards, batch_size: int, n_views: int, image_size: int,
                  use_cameras: bool, selection: str, selection_kwargs: Dict[str, Any],
-                 lenient: bool) -> None:
+                 lenient: bool, rank: int = 0, world: int = 1) -> None:
         self.shards, self.batch_size, self.n_views = shards, batch_size, n_views
         self.image_size, self.use_cameras, self.lenient = image_size, use_cameras, lenient
         self.selection, self.selection_kwargs = selection, selection_kwargs
         self.skipped = SkippedShards(shards.paths)
+        self.rank, self.world = rank, world  # known in the rank's process, see current_reader_slot
 
     def __iter__(self) -> Iterator[Dict[str, Any]]:
         from cadrecon.selection import build_policy, ViewCandidates
 
         policy = build_policy({"name": self.selection, **self.selection_kwargs})
         items = []
-        for raw in iter_eval_samples(self.shards, current_reader_slot(), self.lenient, self.skipped):
+        slot = current_reader_slot(self.rank, self.world)
+        for raw in iter_eval_samples(self.shards, slot, self.lenient, self.skipped):
             try:
                 sample = decode_sample(raw)
             except ShardError:
@@ -191,9 +194,10 @@ class ShardDataModule(pl.LightningDataModule):
         self._resume_position: Dict[str, int] = {}
         self._streams: Dict[str, TrainStream | EvalStream] = {}
 
-    def _world_size(self) -> int:
+    def _rank_world(self) -> Tuple[int, int]:
+        """(global rank, world size): the trainer's when attached, else torch.distributed's."""
         trainer = getattr(self, "trainer", None)
-        return trainer.world_size if trainer is not None else distributed_rank_world()[1]
+        return (trainer.global_rank, trainer.world_size) if trainer is not None else distributed_rank_world()
 
     def train_stream(self, epoch: int = 0, skip_batches: int = 0) -> TrainStream:
         """The training stream of this rank (``batches_per_rank`` equal on every rank)."""
@@ -201,9 +205,10 @@ class ShardDataModule(pl.LightningDataModule):
         shards = SplitShards.from_manifest(self.root, "train")
         if shards.total == 0:
             raise ShardError(f"{self.root} has no training samples")
-        batches = max(1, math.ceil(shards.total / (hp.batch_size * self._world_size())))
+        rank, world = self._rank_world()
+        batches = max(1, math.ceil(shards.total / (hp.batch_size * world)))
         stream = TrainStream(shards, batches, hp.batch_size, tuple(hp.train_views), hp.image_size,
-                             hp.use_cameras, hp.shuffle_buffer, hp.seed, hp.lenient)
+                             hp.use_cameras, hp.shuffle_buffer, hp.seed, hp.lenient, rank, world)
         stream.epoch, stream.skip_batches = epoch, skip_batches
         self._streams["train"] = stream
         return stream
@@ -212,7 +217,8 @@ class ShardDataModule(pl.LightningDataModule):
         """Every sample of ``split`` ("validation" or "test") once across all ranks and workers."""
         hp = self.hparams
         stream = EvalStream(SplitShards.from_manifest(self.root, split), hp.batch_size, hp.eval_views,
-                            hp.image_size, hp.use_cameras, hp.selection, self.selection_kwargs, hp.lenient)
+                            hp.image_size, hp.use_cameras, hp.selection, self.selection_kwargs, hp.lenient,
+                            *self._rank_world())
         self._streams[split] = stream
         return stream
 

@@ -64,11 +64,15 @@ def distributed_rank_world() -> tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
 
 
-def current_reader_slot() -> ReaderSlot:
-    """This process's slot among all DDP ranks x loader workers."""
+def current_reader_slot(rank: int = 0, world: int = 1) -> ReaderSlot:
+    """The slot of (``rank`` of ``world``, this loader worker) among all ranks x workers.
+
+    The rank is given, not looked up: a loader worker is a child of its rank's process, where
+    torch.distributed's state is not to be relied on (and the launcher's RANK variable need not
+    be set), so the stream records its rank where it is made, in the rank's own process.
+    """
     from torch.utils.data import get_worker_info
 
-    rank, world = distributed_rank_world()
     info = get_worker_info()
     worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
     return ReaderSlot(index=rank * workers + worker, count=world * workers)

@@ -12,7 +12,10 @@ Entries:
   ``json2pc.py`` builds it) and ``cad_vec`` .h5 files (vectors only: the solid is the vector's,
   recorded as ``gt_solid: "quantized"``). Splits come from DeepCAD's
   ``train_val_test_split.json`` when one is given, otherwise from :func:`hash_split`.
-* ``synth``: the seeded generator of :mod:`cadrecon.cad.synth`, registered there.
+* ``synth``: the seeded generator of :mod:`cadrecon.cad.synth`. Program i of seed s depends on
+  (s, i) alone, so any part of a build draws only its own models. The generator yields quantized
+  vectors (its designs are snapped to DeepCAD's grid and checked as vectors), so the solid is the
+  vector's: ``gt_solid: "quantized"``.
 
 Splits without a split file (:func:`hash_split`): the first 8 bytes of BLAKE2b(id) read as a
 fraction u in [0, 1): train if u < 0.90, validation if u < 0.95, test otherwise (DeepCAD's
@@ -120,9 +123,7 @@ SOURCES: Registry[ModelSource] = Registry("source")
 
 
 def build_source(name: str, **kwargs: Any) -> ModelSource:
-    """The source registered as ``name``; ``synth`` registers itself on import of its module."""
-    if name == "synth" and name not in SOURCES:
-        import cadrecon.data.synth_source  # noqa: F401  (registers "synth")
+    """The source registered as ``name`` with its arguments."""
     return SOURCES.build(name, **kwargs)
 
 
@@ -205,3 +206,44 @@ class DeepCADSource:
         vector = cut_at_eos(read_cad_vec(path))
         return SourceModel(vector=vector, geometry=CADSequence.from_vector(vector).to_geometry(),
                            gt_solid="quantized", info={"file": str(ref.ref)})
+
+
+# -------------------------------------------------------------------------------- synth
+@SOURCES.register("synth")
+class SynthSource:
+    """``n`` programs of the synthetic generator's stream ``seed`` (:func:`cadrecon.cad.synth.synthesize`).
+
+    Args:
+        n: number of models (indices 0 .. n-1).
+        seed: the generator's seed (program ids are ``synth/SSSS_IIIIIIII``).
+        preset: a :data:`cadrecon.cad.synth.PRESETS` name.
+    """
+
+    name = "synth"
+
+    def __init__(self, n: int, seed: int = 0, preset: str = "default") -> None:
+        from cadrecon.cad.synth import SynthConfig
+
+        if n < 1 or seed < 0:
+            raise ValueError(f"synth needs n >= 1 and seed >= 0, got n={n}, seed={seed}")
+        SynthConfig.preset(preset)  # an unknown preset fails here, not in every worker
+        self.n, self.seed, self.preset = n, seed, preset
+
+    def describe(self) -> Dict[str, Any]:
+        return {"name": self.name, "n": self.n, "seed": self.seed, "preset": self.preset}
+
+    def models(self) -> Tuple[List[ModelRef], List[SourceRejection]]:
+        from cadrecon.cad.synth import program_id
+
+        refs = [ModelRef(program_id(self.seed, i), hash_split(program_id(self.seed, i)), i) for i in range(self.n)]
+        return sorted(refs, key=lambda r: r.id), []
+
+    def load(self, ref: ModelRef) -> SourceModel:
+        from cadrecon.cad.sequence import CADSequence
+        from cadrecon.cad.synth import SynthConfig, synthesize
+
+        program = synthesize(ref.ref, self.seed, SynthConfig.preset(self.preset))
+        return SourceModel(vector=program.vector, geometry=CADSequence.from_vector(program.vector).to_geometry(),
+                           gt_solid="quantized",
+                           info={"index": ref.ref, "preset": self.preset, "features": program.features,
+                                 "attempts": program.attempts})
