@@ -13,7 +13,6 @@ import pytest
 
 from cadrecon.cad import constants as C
 from cadrecon.cad.commands import stats as stats_command
-from cadrecon.cad.commands import synth as synth_command
 from cadrecon.cad.mesh import BuildJob
 from cadrecon.cad.pool import WorkerPool
 from cadrecon.cad.sequence import CADSequence
@@ -29,15 +28,19 @@ def vector_geometry(vec: np.ndarray):
     return CADSequence.from_vector(vec).to_geometry()
 
 
-def assert_build_and_coverage(programs: Programs) -> None:
-    """Every program builds (the kernel's own BuildJob, not the generator's check) into one valid
-    solid, and together they use every command, boolean and extent type."""
+def assert_builds(programs: Programs) -> None:
+    """Every program builds with the kernel's own BuildJob (not the generator's check) into one
+    valid solid with closed wires."""
     job = BuildJob(n_points=0, require_valid=True, convert=vector_geometry)
     with WorkerPool(workers=2, timeout_s=120) as pool:
         results = list(pool.imap_unordered(job, programs))
     failures = [(programs[r.index][0], r.reason) for r in results if not r.ok]
     assert not failures, failures[:5]
     assert all(r.value.n_solids == 1 and r.value.valid and r.value.wires_closed for r in results)
+
+
+def assert_coverage(programs: Programs) -> None:
+    """Together the programs use every command, boolean and extent type."""
     rows = np.concatenate([vec for _, vec in programs])
     assert set(rows[:, 0]) == set(range(C.N_COMMANDS))
     ext = rows[rows[:, 0] == C.EXT_IDX]
@@ -70,7 +73,8 @@ def fifty() -> Programs:
 
 def test_fifty_programs_build_to_one_valid_solid_and_cover_the_vocabulary(fifty):
     assert [data_id for data_id, _ in fifty] == [f"synth/0000_{i:08d}" for i in range(50)]
-    assert_build_and_coverage(fifty)
+    assert_builds(fifty)
+    assert_coverage(fifty)
 
 
 def test_fifty_programs_are_canonical_and_within_deepcad_limits(fifty):
@@ -79,10 +83,16 @@ def test_fifty_programs_are_canonical_and_within_deepcad_limits(fifty):
 
 @pytest.mark.slow
 def test_thousand_programs_seed_0_build_cover_and_round_trip():
-    programs = list(generate_programs(1000, seed=0, workers=2))
-    assert len({vec.tobytes() for _, vec in programs}) == 1000
-    assert_canonical_and_within_limits(programs)
-    assert_build_and_coverage(programs)
+    """Each program is built with the kernel while it is generated (``check_program``: every
+    extrusion and boolean, one valid solid), so one that does not build would have been redrawn,
+    or the generation would raise."""
+    programs = list(synthesize_many(1000, seed=0, workers=2))
+    assert all(p.attempts == len(p.rejections) + 1 for p in programs)
+    vectors = [(p.id, p.vector) for p in programs]
+    assert len({vec.tobytes() for _, vec in vectors}) == 1000
+    assert_canonical_and_within_limits(vectors)
+    assert_coverage(vectors)
+    assert_builds(vectors[::10])  # and, independently of the check, every tenth with BuildJob
 
 
 def test_programs_depend_on_seed_and_index_only(fifty):

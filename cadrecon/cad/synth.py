@@ -8,10 +8,11 @@ One program is drawn, encoded and checked like this::
                 (intersect); in continuous coordinates, as sketch planes, profiles and extents
     encode      Extrude objects -> CADSequence.normalized().quantized().to_vector(), the
                 representation's own json2vec path (canonical curve and loop order included)
-    check       decode the vector, require it to re-encode to itself, build every prefix of the
-                program with the kernel: each must be one BRepCheck-valid solid, each extrusion
-                must change the volume the way its boolean should (a join adds, a cut or an
-                intersect removes), the final solid must fill DeepCAD's normalized frame
+    check       decode the vector, require it to re-encode to itself, build it step by step with
+                the kernel: every extrusion valid, one solid after every boolean, each extrusion
+                changing the volume the way its boolean should (a join adds, a cut or an
+                intersect removes), the final solid BRepCheck-valid and filling DeepCAD's
+                normalized frame (``check_program``)
 
 A draw that fails its check is redrawn from the next attempt's seed, so a program depends on
 (seed, index) alone: ``np.random.default_rng([seed, index, attempt])``, whatever the number of
