@@ -1,6 +1,9 @@
-# cadrecon on a GPU server. The base image brings CUDA torch; Mesa + glvnd give EGL, and the
-# NVIDIA container toolkit mounts the NVIDIA EGL driver when NVIDIA_DRIVER_CAPABILITIES
-# includes "graphics", so the `egl` renderer runs on the GPU chosen by LOCAL_RANK.
+# cadrecon on a GPU server (docker-compose.yml runs its services).
+#
+# The base image brings CUDA torch (the package accepts any torch 2.x, so pip keeps it). Mesa and
+# glvnd give the EGL loader; with NVIDIA_DRIVER_CAPABILITIES including "graphics" the NVIDIA
+# container toolkit mounts the NVIDIA EGL driver and its glvnd vendor file, so the `egl` renderer
+# runs on the GPU its process's LOCAL_RANK names (Mesa's software EGL device stays as fallback).
 FROM pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime
 
 ENV DEBIAN_FRONTEND=noninteractive \
@@ -12,12 +15,16 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/cadrecon
+# Dependencies first, in their own layer: a code change does not reinstall cadquery and friends.
+# The editable install maps the package to /opt/cadrecon/cadrecon, which the next COPY fills.
 COPY pyproject.toml README.md ./
-COPY cadrecon ./cadrecon
-COPY configs ./configs
-COPY ablations ./ablations
-# torch is already in the image; the package accepts any torch 2.x
-RUN python -m pip install --no-cache-dir -e .
+RUN mkdir cadrecon && touch cadrecon/__init__.py \
+    && python -m pip install --no-cache-dir -e . \
+    && rm -r cadrecon
+COPY . .
 
+# Relative paths of the configs (data/shards, runs/..., checkpoints/...) land in the volumes
+# docker-compose.yml mounts here.
+WORKDIR /work
 ENTRYPOINT ["cadrecon"]
 CMD ["--help"]
