@@ -39,19 +39,21 @@ def matrix_to_quaternion_wxyz(R: np.ndarray) -> list:
     return [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
 
 
-def write_ours(path, K, E, names=None):
+def write_ours(path, K, E, names=None, size=(WIDTH, HEIGHT)):
+    """cadrecon's camera JSON for cameras K (3, 3), E (V, 3, 4), by file name or (names None) by index."""
     frames = [{("file" if names else "index"): (names[i] if names else i), "camera_from_world": e.tolist()}
               for i, e in enumerate(E)]
-    path.write_text(json.dumps({"format": "cadrecon-cameras/1", "width": WIDTH, "height": HEIGHT, "K": K.tolist(),
+    path.write_text(json.dumps({"format": "cadrecon-cameras/1", "width": size[0], "height": size[1], "K": K.tolist(),
                                 "frames": frames}))
     return path
 
 
-def write_colmap(folder, K, E, names, model="PINHOLE", extra=()):
+def write_colmap(folder, K, E, names, model="PINHOLE", extra=(), size=(WIDTH, HEIGHT)):
+    """A COLMAP text model of the same cameras (one shared camera)."""
     folder.mkdir(exist_ok=True)
     # COLMAP's principal point is 0.5 px further than OpenCV's
     params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *extra]
-    (folder / "cameras.txt").write_text("# Camera list\n" + f"1 {model} {WIDTH} {HEIGHT} " +
+    (folder / "cameras.txt").write_text("# Camera list\n" + f"1 {model} {size[0]} {size[1]} " +
                                         " ".join(f"{p:.17g}" for p in params) + "\n")
     lines = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
     for i, (e, name) in enumerate(zip(E, names)):
@@ -62,12 +64,13 @@ def write_colmap(folder, K, E, names, model="PINHOLE", extra=()):
     return folder
 
 
-def write_transforms(path, K, E, names):
+def write_transforms(path, K, E, names, size=(WIDTH, HEIGHT)):
+    """A NeRF transforms.json of the same cameras (camera_angle_x: principal point at the centre)."""
     frames = []
     for e, name in zip(E, names):
         camera_from_world = np.vstack([e, [0.0, 0.0, 0.0, 1.0]])
         frames.append({"file_path": name, "transform_matrix": (np.linalg.inv(camera_from_world) @ GL_TO_CV).tolist()})
-    fov_x = 2.0 * math.atan(WIDTH / (2.0 * K[0, 0]))
+    fov_x = 2.0 * math.atan(size[0] / (2.0 * K[0, 0]))
     path.write_text(json.dumps({"camera_angle_x": fov_x, "frames": frames}))
     return path
 

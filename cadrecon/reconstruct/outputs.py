@@ -135,6 +135,8 @@ def build_solid_files(vec: np.ndarray, out_dir: Path, timeout_s: float = 60.0) -
     with WorkerPool(workers=1, timeout_s=timeout_s) as pool:
         (result,) = list(pool.imap_unordered(job, [(SOLID_NAME, np.asarray(vec, dtype=np.int64))]))
     if not result.ok:
+        for file_format in job.formats:  # a STEP written before the mesh export failed is no result
+            (out_dir / f"{SOLID_NAME}.{file_format}").unlink(missing_ok=True)
         return SolidResult(status=result.status, reason=result.reason)
     summary = result.value
     files = {Path(path).suffix.lstrip("."): path for path in summary.files}
