@@ -9,7 +9,8 @@ cad_json files built unquantized) and on synthetic programs (``cadrecon.cad.synt
    an ASCII STL written to a temporary file and read back with ``trimesh.load``, then sampling
    (what pythonocc's ``write_stl_file`` + DeepCAD do), and BRepCheck of the result alone, which
    DeepCAD does not run; so "DeepCAD-equivalent" = build - final check + STL round trip + sample.
-2. ``pool``: ``WorkerPool`` with 2 workers over the synthetic programs, ``BuildJob(n_points=2000)``
+2. ``pool``: ``WorkerPool`` with 2 workers over the first ``--pool-programs`` synthetic programs,
+   ``BuildJob(n_points=2000)``
    reading each vector file in the worker (as ``cadrecon cad build`` does), for each start method,
    each in a fresh interpreter so that start-up (fork server, imports) is paid as a user pays it;
    plus the cost of replacing a crashed worker.
@@ -132,15 +133,15 @@ def cpu_seconds() -> float:
     return times.user + times.system + times.children_user + times.children_system
 
 
-def pool_run(folder: str, start_method: str) -> Dict[str, float]:
-    """In a fresh interpreter: 2 workers over every .npy in ``folder``; and 6 worker replacements.
+def pool_run(folder: str, start_method: str, n: int) -> Dict[str, float]:
+    """In a fresh interpreter: 2 workers over the first ``n`` .npy in ``folder``; and 6 worker replacements.
 
     CPU seconds cover the workers only with fork (forkserver/spawn workers are not our children)."""
     from cadrecon.cad.commands import read_program
     from cadrecon.cad.mesh import BuildJob
     from cadrecon.cad.pool import WorkerPool
 
-    tasks = [(p.stem, str(p)) for p in sorted(Path(folder).glob("*.npy"))]
+    tasks = [(p.stem, str(p)) for p in sorted(Path(folder).glob("*.npy"))[:n]]
     job = BuildJob(n_points=N_POINTS, require_valid=False, convert=read_program)
     start, cpu_before = time.perf_counter(), cpu_seconds()
     first = None
@@ -159,8 +160,8 @@ def pool_run(folder: str, start_method: str) -> Dict[str, float]:
             "programs_per_s": len(tasks) / total, "replacement_ms": 1e3 * replace_s}
 
 
-def in_fresh_interpreter(folder: Path, start_method: str) -> Dict[str, float]:
-    run = subprocess.run([sys.executable, __file__, "--pool-run", str(folder), start_method],
+def in_fresh_interpreter(folder: Path, start_method: str, n: int) -> Dict[str, float]:
+    run = subprocess.run([sys.executable, __file__, "--pool-run", str(folder), start_method, str(n)],
                          capture_output=True, text=True)
     if run.returncode != 0:
         raise RuntimeError(f"pool run ({start_method}) failed:\n{run.stderr}")
@@ -183,11 +184,13 @@ def main(argv: List[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--synthetic", type=int, default=300, help="synthetic programs (seed 0)")
     parser.add_argument("--phase-programs", type=int, default=100, help="synthetic programs timed phase by phase")
+    parser.add_argument("--pool-programs", type=int, default=100, help="synthetic programs per start method")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "kernel.md"))
-    parser.add_argument("--pool-run", nargs=2, metavar=("FOLDER", "START_METHOD"), help=argparse.SUPPRESS)
+    parser.add_argument("--pool-run", nargs=3, metavar=("FOLDER", "START_METHOD", "N"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.pool_run:
-        print(json.dumps(pool_run(*args.pool_run)))
+        folder, start_method, n = args.pool_run
+        print(json.dumps(pool_run(folder, start_method, int(n))))
         return
 
     load = os.getloadavg()[0]
@@ -198,13 +201,13 @@ def main(argv: List[str] | None = None) -> None:
         synthetic = sorted(folder.glob("*.npy"))
         phase_rows = {"DeepCAD fixtures": phases(fixtures),
                       f"synthetic (first {min(args.phase_programs, len(synthetic))})": phases(synthetic[:args.phase_programs])}
-        pools = {method: in_fresh_interpreter(folder, method) for method in START_METHODS}
+        pools = {method: in_fresh_interpreter(folder, method, args.pool_programs) for method in START_METHODS}
         clis = {formats or "(points only)": cli_run(folder, formats) for formats in ("", "step")}
 
     lines = [
         "# Kernel benchmark",
         "",
-        f"`python benchmarks/bench_kernel.py --synthetic {args.synthetic}` on {platform.node()} "
+        f"`python benchmarks/bench_kernel.py --synthetic {args.synthetic} --phase-programs {args.phase_programs} --pool-programs {args.pool_programs}` on {platform.node()} "
         f"({platform.machine()}, {os.cpu_count()} cores, load average {load:.1f} at start: the machine is "
         f"shared, wall-clock numbers under load understate it), Python {platform.python_version()}, "
         f"{datetime.date.today().isoformat()}.",
@@ -231,7 +234,7 @@ def main(argv: List[str] | None = None) -> None:
         "per-face checks stay in it, which favours us slightly) + DeepCAD's CADsolid2pc (ASCII STL file, "
         "trimesh.load, sample). pythonocc itself (conda-only) is not installed here; the OCCT calls are the same.",
         "",
-        f"## 2. WorkerPool, 2 workers, {len(synthetic)} synthetic programs, build + checks + 2000 points "
+        f"## 2. WorkerPool, 2 workers, {min(args.pool_programs, len(synthetic))} synthetic programs, build + checks + 2000 points "
         "(fresh interpreter each)",
         "",
         "| start method | programs/s (wall, start-up included) | first result after (s) | total (s) | ok | "

@@ -105,7 +105,14 @@ def _shape(what: str, call: Callable[[], ShapeT]) -> ShapeT:
 
 
 def _point(plane: PlaneGeom, uv: np.ndarray) -> gp_Pnt:
-    return gp_Pnt(*(float(c) for c in plane.to_3d(uv)))
+    """``PlaneGeom.to_3d`` for one point, without its broadcasting (hot: every curve end point)."""
+    x, y, z = (plane.origin + uv[0] * plane.x_axis + uv[1] * plane.y_axis).tolist()
+    return gp_Pnt(x, y, z)
+
+
+def _same_point(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.allclose(a, b)`` (DeepCAD's zero-length test) for finite 2-D points, 4x cheaper."""
+    return bool(np.all(np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b)))
 
 
 def _direction(vector: np.ndarray) -> gp_Dir:
@@ -115,7 +122,7 @@ def _direction(vector: np.ndarray) -> gp_Dir:
 def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> Optional[TopoDS_Edge]:
     """One sketch curve as an edge in 3-D; None for a zero-length line, which DeepCAD skips."""
     if isinstance(curve, LineGeom):
-        if np.allclose(curve.start, curve.end):
+        if _same_point(curve.start, curve.end):
             return None
         start, end = _point(plane, curve.start), _point(plane, curve.end)
         return occt_call(f"{where} (line)", lambda: BRepBuilderAPI_MakeEdge(start, end).Edge())
@@ -130,7 +137,7 @@ def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> Optional[TopoDS_Edg
     if isinstance(curve, ArcGeom):
         start, mid, end = (_point(plane, p) for p in (curve.start, curve.mid, curve.end))
         return occt_call(f"{where} (arc)",
-                     lambda: BRepBuilderAPI_MakeEdge(GC_MakeArcOfCircle(start, mid, end).Value()).Edge())
+                         lambda: BRepBuilderAPI_MakeEdge(GC_MakeArcOfCircle(start, mid, end).Value()).Edge())
     raise KernelError(f"{where}: unknown curve type {type(curve).__name__}")
 
 
@@ -186,14 +193,8 @@ def _face_statuses(face: TopoDS_Face) -> List[str]:
 @dataclass
 class _Extrusion:
     solid: TopoDS_Shape  # before the boolean with the body
+    face: TopoDS_Face  # its profile, kept to explain an invalid result
     open_loops: List[int]
-    face_statuses: List[str]
-
-    def problems(self, where: str) -> List[str]:
-        problems = [f"{where}: open wire in loop(s) {self.open_loops}"] if self.open_loops else []
-        if self.face_statuses:
-            problems.append(f"{where}: invalid profile face ({', '.join(self.face_statuses)})")
-        return problems
 
 
 def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
@@ -226,9 +227,8 @@ def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
             body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, backward).Shape()).Shape()
         return body
 
-    return _Extrusion(solid=_shape(f"{where}: extrude", make_prisms),
-                      open_loops=[j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)],
-                      face_statuses=_face_statuses(face))
+    return _Extrusion(solid=_shape(f"{where}: extrude", make_prisms), face=face,
+                      open_loops=[j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)])
 
 
 _BOOLEANS = {
@@ -269,17 +269,18 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
     if not program:
         raise KernelError("program has no extrusions")
     problems: List[str] = []
-    wires_closed = True
+    extrusions: List[_Extrusion] = []
     body: Optional[TopoDS_Shape] = None
     for i, extrude in enumerate(program):
         where = f"extrusion {i}"
         if extrude.operation not in _BOOLEANS:
             raise KernelError(f"{where}: unknown operation {extrude.operation}")
         extrusion = _extrusion(extrude, where)
-        wires_closed &= not extrusion.open_loops
-        problems += extrusion.problems(where)
-        if strict and problems:
-            raise InvalidSolidError(problems[0])
+        extrusions.append(extrusion)
+        if extrusion.open_loops:
+            problems.append(f"{where}: open wire in loop(s) {extrusion.open_loops}")
+            if strict:
+                raise InvalidSolidError(problems[0])
         if body is None:
             body = extrusion.solid
         else:
@@ -290,10 +291,17 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
     n_solids = count_solids(body)
     valid = is_valid(body)
     if not valid:
+        # Profile faces are checked only to explain an invalid result (a few ms per program
+        # otherwise): a defect of a profile that the result does not inherit is no defect.
+        for i, extrusion in enumerate(extrusions):
+            statuses = _face_statuses(extrusion.face)
+            if statuses:
+                problems.append(f"extrusion {i}: invalid profile face ({', '.join(statuses)})")
         problems.append("BRepCheck reports the shape invalid")
     if n_solids != 1:
         problems.append(f"{n_solids} solids instead of 1")
     reason = "; ".join(problems) or None
     if strict and reason is not None:
         raise InvalidSolidError(reason)
-    return BuildResult(shape=body, n_solids=n_solids, valid=valid, wires_closed=wires_closed, reason=reason)
+    return BuildResult(shape=body, n_solids=n_solids, valid=valid,
+                       wires_closed=not any(e.open_loops for e in extrusions), reason=reason)

@@ -88,9 +88,12 @@ def tessellate(shape: TopoDS_Shape, tessellation: Tessellation = PROTOCOL_TESSEL
         triangulation = BRep_Tool.Triangulation_s(face, location)
         if triangulation is None:  # a face BRepMesh could not mesh contributes no surface
             continue
-        transform = location.Transformation()
-        nodes = np.array([triangulation.Node(i).Transformed(transform).Coord()
-                          for i in range(1, triangulation.NbNodes() + 1)], dtype=np.float64)  # (V_f, 3)
+        nodes = np.array([triangulation.Node(i).Coord() for i in range(1, triangulation.NbNodes() + 1)],
+                         dtype=np.float64)  # (V_f, 3), in the face's own frame
+        if not location.IsIdentity():
+            transform = location.Transformation()
+            matrix = np.array([[transform.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])  # (3, 4)
+            nodes = nodes @ matrix[:, :3].T + matrix[:, 3]
         triangles = np.array([triangulation.Triangle(i).Get()
                               for i in range(1, triangulation.NbTriangles() + 1)], dtype=np.int64) - 1  # (F_f, 3)
         if len(triangles) == 0:
