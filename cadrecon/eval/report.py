@@ -1,5 +1,5 @@
-"""Evaluation reports: tables of metrics and a gallery of reconstructions, as Markdown and as one
-self-contained HTML file (images embedded), so a report can be mailed or archived as it is."""
+"""Evaluation reports: tables of metrics, figures and a gallery of reconstructions, as Markdown and
+as one self-contained HTML file (images embedded), so a report can be mailed or archived as it is."""
 
 from __future__ import annotations
 
@@ -30,21 +30,45 @@ METRIC_FORMATS = {
 }
 
 
-def format_metric(key: str, value: Optional[float]) -> str:
+def format_metric(key: str, value: Optional[float | str]) -> str:
+    """A cell: numbers by ``METRIC_FORMATS``; text (a cell formatted by its table) as it is."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
+    if isinstance(value, str):
+        return value
     _, scale, decimals = METRIC_FORMATS.get(key, (key, 1.0, 4))
     return f"{value * scale:.{decimals}f}"
 
 
 @dataclass
 class Table:
-    """Rows of metrics (row name -> {metric key: value}) under a caption."""
+    """Rows of metrics (row name -> {column key: value}) under a caption.
+
+    A value is a number (shown by ``METRIC_FORMATS``) or an already formatted string.
+    ``column_labels`` names columns that ``METRIC_FORMATS`` does not; ``sections`` maps a row to
+    the heading of the group it opens; ``row_classes`` marks rows (``paper``: numbers quoted from
+    the paper, ``absent``: no finished run), which the HTML styles.
+    """
 
     title: str
-    rows: Dict[str, Dict[str, Optional[float]]]
+    rows: Dict[str, Dict[str, Optional[float | str]]]
     columns: Sequence[str]
     note: str = ""
+    column_labels: Dict[str, str] = field(default_factory=dict)
+    sections: Dict[str, str] = field(default_factory=dict)
+    row_classes: Dict[str, str] = field(default_factory=dict)
+
+    def header(self, column: str) -> str:
+        return self.column_labels.get(column) or METRIC_FORMATS.get(column, (column,))[0]
+
+
+@dataclass
+class Figure:
+    """A plot (PNG bytes) with its caption."""
+
+    title: str
+    png: bytes
+    caption: str = ""
 
 
 @dataclass
@@ -55,7 +79,7 @@ class GalleryItem:
     views: List[np.ndarray]  # (H, W, 3) uint8 each
     view_captions: List[str]
     prediction: Optional[np.ndarray]  # (H, W, 3) uint8 render of the predicted solid, None if invalid
-    ground_truth: np.ndarray  # (H, W, 3) uint8 render of the GT solid
+    ground_truth: Optional[np.ndarray]  # (H, W, 3) uint8 render of the GT solid, None if it did not build
     caption: str = ""
 
 
@@ -64,6 +88,7 @@ class Report:
     title: str
     intro: str = ""
     tables: List[Table] = field(default_factory=list)
+    figures: List[Figure] = field(default_factory=list)
     gallery: List[GalleryItem] = field(default_factory=list)
     appendix: Dict[str, str] = field(default_factory=dict)  # heading -> preformatted text
 
@@ -77,14 +102,33 @@ def _png_bytes(image: np.ndarray) -> bytes:
 
 
 def _markdown_table(table: Table) -> List[str]:
-    header = [METRIC_FORMATS.get(c, (c,))[0] for c in table.columns]
+    header = [table.header(c) for c in table.columns]
     lines = [f"### {table.title}", "", "| | " + " | ".join(header) + " |",
              "|---|" + "---|" * len(header)]
     for name, values in table.rows.items():
-        lines.append(f"| {name} | " + " | ".join(format_metric(c, values.get(c)) for c in table.columns) + " |")
+        if name in table.sections:
+            lines.append(f"| **{table.sections[name]}** |" + " |" * len(header))
+        cells = [format_metric(c, values.get(c)) for c in table.columns]
+        if table.row_classes.get(name) == "paper":  # quoted numbers, set apart from the runs'
+            name, cells = f"*{name}*", [f"*{c}*" if c != "–" else c for c in cells]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if table.note:
         lines += ["", table.note]
     return lines + [""]
+
+
+def _html_table(table: Table) -> str:
+    cells = "".join(f"<th>{html.escape(table.header(c))}</th>" for c in table.columns)
+    rows = []
+    for name, values in table.rows.items():
+        if name in table.sections:
+            rows.append(f"<tr class='section'><th colspan='{len(table.columns) + 1}'>"
+                        f"{html.escape(table.sections[name])}</th></tr>")
+        css = table.row_classes.get(name)
+        rows.append(f"<tr{f' class={css!r}' if css else ''}><th>{html.escape(name)}</th>"
+                    + "".join(f"<td>{html.escape(format_metric(c, values.get(c)))}</td>" for c in table.columns)
+                    + "</tr>")
+    return f"<h2>{html.escape(table.title)}</h2><table><tr><th></th>{cells}</tr>{''.join(rows)}</table>"
 
 
 def write_report(report: Report, out: str | Path) -> Dict[str, Path]:
@@ -97,16 +141,20 @@ def write_report(report: Report, out: str | Path) -> Dict[str, Path]:
     for table in report.tables:
         md += _markdown_table(table)
 
-    body = [f"<h1>{html.escape(report.title)}</h1>", f"<p>{html.escape(report.intro)}</p>"]
+    body = [f"<h1>{html.escape(report.title)}</h1>"]
+    body += [f"<p>{html.escape(paragraph)}</p>" for paragraph in report.intro.split("\n\n")]
     for table in report.tables:
-        cells = "".join(f"<th>{html.escape(METRIC_FORMATS.get(c, (c,))[0])}</th>" for c in table.columns)
-        rows = "".join(
-            f"<tr><th>{html.escape(name)}</th>"
-            + "".join(f"<td>{format_metric(c, values.get(c))}</td>" for c in table.columns) + "</tr>"
-            for name, values in table.rows.items())
-        body.append(f"<h2>{html.escape(table.title)}</h2><table><tr><th></th>{cells}</tr>{rows}</table>")
+        body.append(_html_table(table))
         if table.note:
             body.append(f"<p class='note'>{html.escape(table.note)}</p>")
+
+    for index, figure in enumerate(report.figures):
+        name = f"figure{index:02d}.png"
+        (images_dir / name).write_bytes(figure.png)
+        md += [f"## {figure.title}", "", f"![{figure.title}](images/{name})", "", figure.caption, ""]
+        uri = "data:image/png;base64," + base64.b64encode(figure.png).decode()
+        body.append(f"<h2>{html.escape(figure.title)}</h2><img class='plot' src={uri!r}>"
+                    f"<p class='note'>{html.escape(figure.caption)}</p>")
 
     if report.gallery:
         md += ["## Reconstructions", ""]
@@ -140,14 +188,18 @@ def write_report(report: Report, out: str | Path) -> Dict[str, Path]:
 
     for heading, text in report.appendix.items():
         md += [f"## {heading}", "", "```", text.rstrip(), "```", ""]
-        body.append(f"<h2>{html.escape(heading)}</h2><pre>{html.escape(text)}</pre>")
+        # collapsed: a sweep's report carries one full config per run
+        body.append(f"<details><summary>{html.escape(heading)}</summary><pre>{html.escape(text)}</pre></details>")
 
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 10px;"
              "text-align:right}th:first-child{text-align:left}.row{display:flex;flex-wrap:wrap;gap:8px}"
              "figure{margin:0;text-align:center;font-size:12px}img{width:128px;height:128px;"
              "border:1px solid #ddd}.missing{width:128px;height:128px;background:#fee;line-height:128px}"
-             "pre{background:#f6f6f6;padding:8px;overflow:auto;font-size:12px}.note{color:#555}")
+             "pre{background:#f6f6f6;padding:8px;overflow:auto;font-size:12px}.note{color:#555}"
+             "tr.paper{color:#666;font-style:italic;background:#f7f7fb}tr.absent{color:#a33}"
+             "tr.section th{text-align:left;background:#eee}img.plot{width:auto;height:auto;max-width:100%}"
+             "summary{cursor:pointer;margin:.4em 0}")
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(report.title)}</title>"
             f"<style>{style}</style></head><body>{''.join(body)}</body></html>")
     paths = {"md": out / "report.md", "html": out / "report.html"}
