@@ -1,0 +1,711 @@
+"""``cadrecon sweep ablations/X.yaml -o DIR``: every variant of one paper table, trained and tested.
+
+An ablation file is a base config per scale plus named override sets, and the paper table the
+variants fill (its layout: :mod:`cadrecon.eval.tables`)::
+
+    base: {paper: ../configs/full.yaml, quickstart: ../configs/quickstart.yaml}
+    table: {title: ..., columns: [...], rows: [{label: ..., variant: max, paper: {...}}, ...]}
+    variants:
+      max: {train: {model.aggregator: max}}             # trains, then tests
+      random_views:                                     # tests another variant's checkpoint
+        checkpoint_from: attention
+        test: {data.selection: random}
+    gallery: attention                                  # whose predictions the report shows
+
+``train`` overrides shape the trained model (and its test); ``test`` overrides only the test.
+A key is a dotted config path; its value replaces what is there (``data.selection_kwargs:
+{lambda_c: 1.0}`` replaces the whole mapping, ``data.selection_kwargs.lambda_c: 1.0`` one entry).
+A file may instead take its variants (and base) from another: ``variants_from: other.yaml``
+(the paper's per-primitive table reports other metrics of the lambda table's runs).
+
+Each variant's config is resolved through the LightningCLI parser (so a bad key fails before
+anything runs) and written to ``DIR/<variant>/``; see :mod:`cadrecon.eval.runs` for the layout.
+Runs are keyed by content: a variant whose training config equals another's (in this file, or
+finished in DIR by another table's sweep) reuses its checkpoint, and one whose test config
+equals a finished one reuses its metrics, so sweeping every table into one DIR trains each
+distinct model once. A finished variant is skipped; a failed one is recorded and the sweep
+goes on (the exit status is 1 if any failed).
+
+Launchers: ``local`` runs ``cadrecon fit`` / ``cadrecon test`` subprocesses one after another;
+``print`` writes the configs and prints one command line per variant; ``slurm`` writes a job
+array (one task per variant) and a submit script that makes the test-only tasks wait for the
+tasks that train their checkpoints. Rerunning the sweep locally afterwards collects the metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import logging
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import yaml
+
+from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json, variant_dirs, write_json
+from cadrecon.eval.tables import TableSpec
+
+log = logging.getLogger("cadrecon.sweep")
+
+LAUNCHERS = ("local", "print", "slurm")
+VARIANT_KEYS = {"train", "test", "checkpoint_from"}
+
+
+class AblationError(ValueError):
+    """An ablation file is malformed or a variant's config does not resolve; names file and key."""
+
+
+# ------------------------------------------------------------------------------ files
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    train: Dict[str, Any]  # dotted key -> value: what the trained model is
+    test: Dict[str, Any]  # dotted key -> value: test-time only
+    checkpoint_from: Optional[str] = None  # test this variant's checkpoint instead of training
+
+    @property
+    def trains(self) -> bool:
+        return self.checkpoint_from is None
+
+
+@dataclass(frozen=True)
+class Ablation:
+    path: Path
+    bases: Dict[str, Path]  # scale -> base config
+    table: TableSpec
+    variants: Dict[str, Variant]
+    gallery: Optional[str] = None
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+
+def _overrides(value: Any, where: str) -> Dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping) or not all(isinstance(k, str) and k for k in value):
+        raise AblationError(f"{where} must map dotted config keys to values, got {value!r}")
+    return dict(value)
+
+
+def _read_yaml(path: Path) -> Dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise AblationError(f"ablation file not found: {path}") from None
+    except yaml.YAMLError as error:
+        raise AblationError(f"{path} is not valid YAML: {error}") from None
+    if not isinstance(data, dict):
+        raise AblationError(f"{path} must hold a mapping, got {type(data).__name__}")
+    return data
+
+
+def load_ablation(path: str | Path) -> Ablation:
+    """Read and check an ablation file (paths in it are relative to the file)."""
+    path = Path(path)
+    data = _read_yaml(path)
+    unknown = set(data) - {"base", "table", "variants", "variants_from", "gallery"}
+    if unknown:
+        raise AblationError(f"{path}: unknown top-level keys {sorted(unknown)}")
+    if "variants_from" in data:
+        if {"base", "variants", "gallery"} & set(data):
+            raise AblationError(f"{path}: variants_from takes base, variants and gallery from that file; "
+                                "do not give them here too")
+        source = load_ablation(path.parent / str(data["variants_from"]))
+        bases, variants, gallery = source.bases, source.variants, source.gallery
+    else:
+        bases = _bases(data.get("base"), path)
+        variants = _variants(data.get("variants"), path)
+        gallery = data.get("gallery")
+    table = TableSpec.from_dict(path.stem, data.get("table"), str(path))
+    for variant in table.variants:
+        if variant not in variants:
+            raise AblationError(f"{path}: table row names variant {variant!r}, which is not defined "
+                                f"(variants: {', '.join(variants)})")
+    if gallery is not None and gallery not in variants:
+        raise AblationError(f"{path}: gallery names variant {gallery!r}, which is not defined")
+    return Ablation(path, bases, table, variants, gallery)
+
+
+def _bases(value: Any, path: Path) -> Dict[str, Path]:
+    if not isinstance(value, Mapping) or not value:
+        raise AblationError(f"{path}: base must map each scale to a config file, e.g. "
+                            "{paper: ../configs/full.yaml, quickstart: ../configs/quickstart.yaml}")
+    bases = {}
+    for scale, config in value.items():
+        config_path = (path.parent / str(config)).resolve()
+        if not config_path.is_file():
+            raise AblationError(f"{path}: base config of scale {scale!r} not found: {config_path}")
+        bases[str(scale)] = config_path
+    return bases
+
+
+def _variants(value: Any, path: Path) -> Dict[str, Variant]:
+    if not isinstance(value, Mapping) or not value:
+        raise AblationError(f"{path}: variants must be a non-empty mapping of name -> overrides")
+    variants = {}
+    for name, entry in value.items():
+        entry = {} if entry is None else entry
+        where = f"{path}: variant {name!r}"
+        if not isinstance(entry, Mapping) or set(entry) - VARIANT_KEYS:
+            raise AblationError(f"{where} may have only {sorted(VARIANT_KEYS)}, got {entry!r}")
+        if not str(name).replace("_", "").replace("-", "").isalnum():
+            raise AblationError(f"{where}: a name is letters, digits, '_' and '-' (it names a folder)")
+        source = entry.get("checkpoint_from")
+        if source is not None and entry.get("train"):
+            raise AblationError(f"{where}: a variant that tests {source!r}'s checkpoint cannot change "
+                                "the trained model (train overrides); give test overrides only")
+        variants[str(name)] = Variant(str(name), _overrides(entry.get("train"), f"{where}: train"),
+                                      _overrides(entry.get("test"), f"{where}: test"),
+                                      None if source is None else str(source))
+    for variant in variants.values():
+        source = variant.checkpoint_from
+        if source is not None and (source not in variants or not variants[source].trains):
+            raise AblationError(f"{path}: variant {variant.name!r}: checkpoint_from must name a variant "
+                                f"that trains, got {source!r}")
+    return variants
+
+
+# --------------------------------------------------------------------------- configs
+class ConfigResolver:
+    """Resolves configs exactly as ``cadrecon fit -c ...`` would, without building anything."""
+
+    def __init__(self) -> None:
+        from cadrecon.data.datamodule import ShardDataModule
+        from cadrecon.models.module import CadReconModule
+        from cadrecon.train import CadReconCLI
+
+        class ParseOnly(CadReconCLI):  # the CLI's parser, with nothing seeded or instantiated
+            def _set_seed(self) -> None:
+                pass
+
+            def instantiate_classes(self) -> None:
+                pass
+
+        with warnings.catch_warnings():  # "args given while sys.argv has arguments": they are the sweep's
+            warnings.simplefilter("ignore", UserWarning)
+            cli = ParseOnly(CadReconModule, ShardDataModule, args=[], run=False, seed_everything_default=0,
+                            parser_kwargs={"exit_on_error": False})
+        self.parser = cli.parser
+        self._bases: Dict[tuple, Dict[str, Any]] = {}
+
+    def _base(self, config_files: Sequence[Path]) -> Dict[str, Any]:
+        key = tuple(str(p) for p in config_files)
+        if key not in self._bases:
+            args = [a for p in config_files for a in ("-c", str(p))]
+            self._bases[key] = yaml.safe_load(self.parser.dump(self.parser.parse_args(args)))
+        return copy.deepcopy(self._bases[key])
+
+    def resolve(self, config_files: Sequence[Path], overrides: Mapping[str, Any]) -> Dict[str, Any]:
+        """The full config (every key, defaults filled) of ``config_files`` plus ``overrides``.
+
+        Raises ArgumentError (unknown key, wrong type) or KeyError (a path through a non-mapping).
+        """
+        config = self._base(config_files)
+        for key, value in overrides.items():
+            _set_path(config, key, copy.deepcopy(value))
+        # parse_object checks every key and type, and fills what a class's defaults add
+        return yaml.safe_load(self.parser.dump(self.parser.parse_object(copy.deepcopy(config)), skip_validation=True))
+
+
+def _set_path(config: Dict[str, Any], dotted: str, value: Any) -> None:
+    node = config
+    *parents, leaf = dotted.split(".")
+    for index, part in enumerate(parents):
+        child = node.get(part)
+        if child is None:
+            child = node[part] = {}
+        if not isinstance(child, dict):
+            raise KeyError(f"{'.'.join(parents[:index + 1])} is {child!r}, not a mapping, so {dotted} cannot be set")
+        node = child
+    node[leaf] = value
+
+
+def place(config: Dict[str, Any], output_dir: Path, checkpoint_dir: Path) -> Dict[str, Any]:
+    """``config`` writing everything under ``output_dir`` (trainer root, every logger) and its
+    checkpoints into ``checkpoint_dir``."""
+    config = copy.deepcopy(config)
+    config["trainer"]["default_root_dir"] = str(output_dir)
+    loggers = config["trainer"].get("logger")
+    for logger in loggers if isinstance(loggers, list) else [loggers]:
+        if isinstance(logger, dict) and "save_dir" in (logger.get("init_args") or {}):
+            logger["init_args"]["save_dir"] = str(output_dir)
+    config.setdefault("checkpoint", {})["dirpath"] = str(checkpoint_dir)
+    return config
+
+
+def fingerprint(config: Mapping[str, Any]) -> str:
+    """What a run computes, independent of where it writes: equal fingerprints, equal runs."""
+    neutral = place(dict(config), Path("."), Path("."))
+    return hashlib.sha256(json.dumps(neutral, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def parameter_counts(config: Mapping[str, Any]) -> Dict[str, int]:
+    """Trainable and total parameters of the config's model, built on the meta device (no
+    memory, no weights: the counts do not depend on them)."""
+    import torch
+
+    from cadrecon.models.finetune import parameter_counts as count
+    from cadrecon.models.module import CadReconModule
+
+    model_args = {**config["model"], "backbone_checkpoint": None}
+    with torch.device("meta"):
+        model = CadReconModule(**model_args)
+    counts = count(model)
+    return {"params_trainable": counts["trainable"], "params_total": counts["total"]}
+
+
+# ------------------------------------------------------------------------------ plan
+@dataclass
+class Step:
+    """One variant of the sweep: what it runs and whose checkpoint it tests."""
+
+    variant: Variant
+    test_config: Dict[str, Any]
+    fit_config: Optional[Dict[str, Any]]  # None: tests ``source``'s checkpoint
+    source: str  # the variant whose checkpoint is tested (itself when it trains)
+    note: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.variant.name
+
+    @property
+    def trains(self) -> bool:
+        return self.fit_config is not None
+
+
+@dataclass
+class SweepPlan:
+    ablation: Ablation
+    scale: str
+    out: Path
+    config_files: List[Path]
+    steps: List[Step] = field(default_factory=list)
+
+    def step(self, name: str) -> Step:
+        return next(s for s in self.steps if s.name == name)
+
+
+def plan_sweep(ablation: Ablation, scale: str, out: Path, extra_configs: Sequence[Path] = (),
+               shards: Optional[str] = None, only: Optional[Sequence[str]] = None,
+               resolver: Optional[ConfigResolver] = None) -> SweepPlan:
+    """Resolve every variant's configs (training variants first); ``only`` keeps those variants
+    and the variants that train their checkpoints."""
+    if scale not in ablation.bases:
+        raise AblationError(f"{ablation.path}: no base config for scale {scale!r} (has {', '.join(ablation.bases)})")
+    for path in extra_configs:
+        if not Path(path).is_file():
+            raise AblationError(f"config not found: {path}")
+    resolver = resolver or ConfigResolver()
+    out = Path(out).resolve()
+    files = [ablation.bases[scale], *[Path(p).resolve() for p in extra_configs]]
+    common = {"data.root": str(Path(shards).resolve())} if shards else {}
+
+    names = list(ablation.variants)
+    if only:
+        unknown = [n for n in only if n not in ablation.variants]
+        if unknown:
+            raise AblationError(f"{ablation.path}: --only names unknown variants {unknown} "
+                                f"(variants: {', '.join(names)})")
+        needed = set(only) | {ablation.variants[n].checkpoint_from for n in only} - {None}
+        names = [n for n in names if n in needed]
+    ordered = [n for n in names if ablation.variants[n].trains] + [n for n in names if not ablation.variants[n].trains]
+
+    def resolve(variant: Variant, overrides: Mapping[str, Any]) -> Dict[str, Any]:
+        try:
+            return resolver.resolve(files, {**common, **overrides})
+        except Exception as error:  # jsonargparse's ArgumentError, or a path through a scalar
+            raise AblationError(f"{ablation.path}: variant {variant.name!r} does not resolve at scale "
+                                f"{scale!r}: {error}") from None
+
+    plan = SweepPlan(ablation, scale, out, files)
+    trained_by_fingerprint: Dict[str, str] = {}
+    for name in ordered:
+        variant = ablation.variants[name]
+        if variant.trains:
+            fit = place(resolve(variant, variant.train), out / name, out / name / "checkpoints")
+            test = resolve(variant, {**variant.train, **variant.test})
+            fit_fp = fingerprint(fit)
+            finished = _find_finished(out, "fit_fingerprint", fit_fp, exclude=name) if out.is_dir() else None
+            if fit_fp in trained_by_fingerprint:
+                twin = trained_by_fingerprint[fit_fp]
+                plan.steps.append(Step(variant, _test_placed(test, out, name), None, twin,
+                                       note=f"same training config as {twin}"))
+            elif finished is not None:
+                trained_by_fingerprint[fit_fp] = finished.name
+                plan.steps.append(Step(variant, _test_placed(test, out, name), None, finished.name,
+                                       note=f"same training config as {finished.name} (trained before in {out})"))
+            else:
+                trained_by_fingerprint[fit_fp] = name
+                plan.steps.append(Step(variant, _test_placed(test, out, name), fit, name))
+        else:
+            source = ablation.variants[variant.checkpoint_from]
+            test = resolve(variant, {**source.train, **variant.test})
+            # the source may itself test a twin's checkpoint
+            plan.steps.append(Step(variant, _test_placed(test, out, name), None,
+                                   plan.step(source.name).source))
+    return plan
+
+
+def _test_placed(config: Dict[str, Any], out: Path, name: str) -> Dict[str, Any]:
+    return place(config, out / name / "test", out / name / "checkpoints")
+
+
+# -------------------------------------------------------------------------- records
+def _dump(config: Mapping[str, Any]) -> str:
+    return yaml.safe_dump(dict(config), sort_keys=False)
+
+
+def _record(paths: VariantPaths) -> Dict[str, Any]:
+    return read_json(paths.record) if paths.record.is_file() else {}
+
+
+def _checkpoint_in(directory: Path) -> Optional[Path]:
+    """The checkpoint a finished training leaves: the best by the monitored metric, else the last
+    (a run too short to validate has no best)."""
+    for name in ("best.ckpt", "last.ckpt"):
+        if (directory / name).is_file():
+            return directory / name
+    return None
+
+
+def _find_finished(out: Path, key: str, value: str, exclude: str) -> Optional[VariantPaths]:
+    """Another variant folder of ``out`` whose record has ``key == value`` and that finished it."""
+    for name, paths in variant_dirs(out).items():
+        record = _record(paths)
+        if name == exclude or record.get(key) != value:
+            continue
+        if key == "fit_fingerprint" and record.get("checkpoint") and Path(record["checkpoint"]).is_file():
+            return paths
+        if key == "test_fingerprint" and paths.metrics.is_file():
+            return paths
+    return None
+
+
+def _tail(path: Path, lines: int = 25) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except FileNotFoundError:
+        return ""
+
+
+def rebuild_summary(out: Path, ablation: Optional[Ablation] = None, scale: Optional[str] = None) -> Dict[str, Any]:
+    """DIR/sweep.json from the variant folders, keeping the tables of earlier sweeps into DIR."""
+    summary_path = out / SWEEP_FILE
+    summary = read_json(summary_path) if summary_path.is_file() else {"tables": {}}
+    if ablation is not None:
+        summary["tables"][ablation.name] = {**ablation.table.to_dict(), "ablation": str(ablation.path.resolve()),
+                                            "scale": scale, "gallery": ablation.gallery}
+    variants = {}
+    for name, paths in variant_dirs(out).items():
+        record = _record(paths)
+        record["metrics"] = read_json(paths.metrics) if paths.metrics.is_file() else None
+        variants[name] = record
+    summary["variants"] = variants
+    write_json(summary_path, summary)
+    return summary
+
+
+# ------------------------------------------------------------------------- launchers
+def cli_command(*args: str) -> List[str]:
+    """``cadrecon ARGS`` through this interpreter (the console script may not be on PATH)."""
+    return [sys.executable, "-m", "cadrecon.cli", *args]
+
+
+def _run_logged(command: List[str], log_path: Path) -> int:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("WANDB_MODE", "offline")
+    with open(log_path, "w") as log_file:
+        log_file.write(shlex.join(command) + "\n\n")
+        log_file.flush()
+        return subprocess.run(command, stdout=log_file, stderr=subprocess.STDOUT, env=env).returncode
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+class LocalRunner:
+    """Runs a plan's steps one after another on this machine; every outcome goes to run.json."""
+
+    def __init__(self, plan: SweepPlan) -> None:
+        self.plan = plan
+        self._params: Dict[str, Dict[str, Any]] = {}  # fit fingerprint -> parameter counts
+
+    def run(self) -> Dict[str, str]:
+        statuses = {}
+        for index, step in enumerate(self.plan.steps, 1):
+            started = time.time()
+            prefix = f"[{index}/{len(self.plan.steps)}] {step.name}"
+            try:
+                statuses[step.name] = self._run_step(step, prefix)
+            except StepFailed as failure:
+                statuses[step.name] = "failed"
+                self._update(step, status="failed", error=str(failure))
+                _progress(f"{prefix}: FAILED: {str(failure).splitlines()[0]}")
+                continue
+            _progress(f"{prefix}: {statuses[step.name]} ({time.time() - started:.0f} s)")
+        return statuses
+
+    def _paths(self, name: str) -> VariantPaths:
+        return VariantPaths(self.plan.out / name)
+
+    def _update(self, step: Step, **fields: Any) -> Dict[str, Any]:
+        paths = self._paths(step.name)
+        record = {**_record(paths), **fields}
+        write_json(paths.record, record)
+        return record
+
+    def _run_step(self, step: Step, prefix: str) -> str:
+        paths = self._paths(step.name)
+        test_fp = fingerprint(step.test_config)
+        fit_fp = fingerprint(step.fit_config) if step.trains else None
+        previous = _record(paths)
+        if previous.get("test_fingerprint") not in (None, test_fp):
+            raise StepFailed(f"{paths.root} holds a run of another config (the ablation file, scale or base "
+                             "changed); sweep into another -o folder, or delete that folder to rerun it")
+        if paths.metrics.is_file():
+            return "finished before"
+        paths.root.mkdir(parents=True, exist_ok=True)
+        paths.config.write_text(_dump(step.test_config))
+        if step.trains:
+            paths.fit_config.write_text(_dump(step.fit_config))
+        self._update(step, variant=step.name, ablation=str(self.plan.ablation.path.resolve()), scale=self.plan.scale,
+                     trains=step.trains, source=step.source, note=step.note, test_fingerprint=test_fp,
+                     fit_fingerprint=fit_fp, status="running", error=None)
+
+        collected = self._collect(step)
+        if collected:
+            return collected
+        checkpoint = self._fit(step, paths, prefix) if step.trains else self._source_checkpoint(step)
+        self._update(step, checkpoint=str(checkpoint))
+
+        twin = _find_finished(self.plan.out, "test_fingerprint", test_fp, exclude=step.name)
+        if twin is not None:
+            shutil.copyfile(twin.metrics, paths.metrics)
+            self._update(step, status="done", metrics_from=twin.name)
+            return f"metrics of {twin.name} (same test config)"
+        self._test(step, paths, checkpoint, prefix)
+        return "done"
+
+    def _collect(self, step: Step) -> Optional[str]:
+        """Metrics of a test that already ran (a printed command, or a sweep stopped before it
+        recorded them): the config check above makes sure they are this config's."""
+        paths = self._paths(step.name)
+        written = sorted(paths.test_dir.rglob("test_metrics.json"), key=lambda p: p.stat().st_mtime)
+        if not written:
+            return None
+        if step.trains and not _record(paths).get("checkpoint"):
+            checkpoint = _checkpoint_in(paths.checkpoints)
+            self._update(step, checkpoint=None if checkpoint is None else str(checkpoint))
+        self._write_metrics(step, read_json(written[-1]))
+        return "collected"
+
+    def _fit(self, step: Step, paths: VariantPaths, prefix: str) -> Path:
+        own = _record(paths)
+        if own.get("fit_done") and own.get("checkpoint") and Path(own["checkpoint"]).is_file():
+            return Path(own["checkpoint"])  # trained before; its test is what is missing
+        # a twin may have finished since the plan was made (another task of a cluster sweep)
+        twin = _find_finished(self.plan.out, "fit_fingerprint", fingerprint(step.fit_config), exclude=step.name)
+        if twin is not None:
+            _progress(f"{prefix}: checkpoint of {twin.name} (same training config)")
+            self._update(step, checkpoint_from=twin.name)
+            return Path(_record(twin)["checkpoint"])
+        command = cli_command("fit", "-c", str(paths.fit_config))
+        last = paths.checkpoints / "last.ckpt"
+        if last.is_file():  # an interrupted sweep: continue the run where it stopped
+            command.append(f"--ckpt_path={last}")
+        _progress(f"{prefix}: training (log: {paths.fit_log})")
+        started = time.time()
+        if _run_logged(command, paths.fit_log) != 0:
+            raise StepFailed(f"cadrecon fit failed (log: {paths.fit_log}):\n{_tail(paths.fit_log)}")
+        checkpoint = _checkpoint_in(paths.checkpoints)
+        if checkpoint is None:
+            raise StepFailed(f"cadrecon fit left no checkpoint in {paths.checkpoints} (log: {paths.fit_log})")
+        self._update(step, fit_s=round(time.time() - started, 1), fit_done=True)
+        return checkpoint
+
+    def _source_checkpoint(self, step: Step) -> Path:
+        source = _record(self._paths(step.source))
+        checkpoint = source.get("checkpoint")
+        if not checkpoint or not Path(checkpoint).is_file():
+            raise StepFailed(f"needs the checkpoint of variant {step.source!r}, which has none "
+                             f"(status: {source.get('status', 'not run')})")
+        return Path(checkpoint)
+
+    def _test(self, step: Step, paths: VariantPaths, checkpoint: Path, prefix: str) -> None:
+        shutil.rmtree(paths.test_dir, ignore_errors=True)  # exactly one test_metrics.json below
+        _progress(f"{prefix}: testing {checkpoint.name} of {checkpoint.parent.parent.name} (log: {paths.test_log})")
+        started = time.time()
+        command = cli_command("test", "-c", str(paths.config), f"--ckpt_path={checkpoint}")
+        if _run_logged(command, paths.test_log) != 0:
+            raise StepFailed(f"cadrecon test failed (log: {paths.test_log}):\n{_tail(paths.test_log)}")
+        written = list(paths.test_dir.rglob("test_metrics.json"))
+        if len(written) != 1:
+            raise StepFailed(f"cadrecon test wrote {len(written)} test_metrics.json under {paths.test_dir}, "
+                             f"expected 1 (log: {paths.test_log})")
+        self._update(step, test_s=round(time.time() - started, 1))
+        self._write_metrics(step, read_json(written[0]))
+
+    def _write_metrics(self, step: Step, metrics: Dict[str, Any]) -> None:
+        key = json.dumps(step.test_config["model"], sort_keys=True, default=str)
+        if key not in self._params:
+            try:
+                self._params[key] = parameter_counts(step.test_config)
+            except Exception as error:  # a count is a column of one table; the metrics stand without it
+                log.warning("%s: parameter count failed: %s", step.name, error)
+                self._params[key] = {}
+        write_json(self._paths(step.name).metrics, {**metrics, **self._params[key]})
+        self._update(step, status="done")
+
+
+class StepFailed(RuntimeError):
+    """One variant failed; the sweep records why and goes on with the others."""
+
+
+def print_commands(plan: SweepPlan) -> List[str]:
+    """Write every variant's configs and return one shell line per variant still to run."""
+    lines = []
+    for step in plan.steps:
+        paths = VariantPaths(plan.out / step.name)
+        if paths.metrics.is_file():
+            continue
+        _write_configs(plan, step, paths)
+        # a finished source names its checkpoint; one still to train will leave best.ckpt
+        recorded = _record(VariantPaths(plan.out / step.source)).get("checkpoint")
+        checkpoint = recorded or plan.out / step.source / "checkpoints" / "best.ckpt"
+        test = shlex.join(["cadrecon", "test", "-c", str(paths.config), f"--ckpt_path={checkpoint}"])
+        if step.trains and not _record(paths).get("fit_done"):
+            fit = ["cadrecon", "fit", "-c", str(paths.fit_config)]
+            last = paths.checkpoints / "last.ckpt"
+            fit += [f"--ckpt_path={last}"] if last.is_file() else []  # continue an interrupted run
+            lines.append(shlex.join(fit) + " && " + test)
+        else:
+            lines.append(test)
+    return lines
+
+
+def _write_configs(plan: SweepPlan, step: Step, paths: VariantPaths) -> None:
+    paths.root.mkdir(parents=True, exist_ok=True)
+    paths.config.write_text(_dump(step.test_config))
+    if step.trains:
+        paths.fit_config.write_text(_dump(step.fit_config))
+    record = {**_record(paths), "variant": step.name, "ablation": str(plan.ablation.path.resolve()), "scale": plan.scale,
+              "trains": step.trains, "source": step.source, "note": step.note,
+              "test_fingerprint": fingerprint(step.test_config),
+              "fit_fingerprint": fingerprint(step.fit_config) if step.trains else None}
+    record.setdefault("status", "planned")
+    write_json(paths.record, record)
+
+
+def write_slurm(plan: SweepPlan, sweep_args: Sequence[str]) -> Path:
+    """DIR/sweep.sbatch (a job array, task i = variant i) and DIR/submit.sh, which submits the
+    training tasks and then the test-only tasks with a dependency on the tasks they need."""
+    steps = [s for s in plan.steps if not VariantPaths(plan.out / s.name).metrics.is_file()]
+    for step in steps:
+        _write_configs(plan, step, VariantPaths(plan.out / step.name))
+    names = [s.name for s in steps]
+    fit = next((s.fit_config for s in steps if s.trains), plan.steps[0].test_config)
+    devices = fit["trainer"].get("devices", 1)
+    gpus = f"#SBATCH --gres=gpu:{devices}\n" if fit["trainer"].get("accelerator") in ("gpu", "cuda") else ""
+    sweep_command = shlex.join(["cadrecon", "sweep", *sweep_args])
+    script = plan.out / "sweep.sbatch"
+    script.write_text(
+        "#!/bin/bash\n"
+        f"#SBATCH --job-name=cadrecon-{plan.ablation.name}\n"
+        f"#SBATCH --output={plan.out}/slurm-%A_%a.out\n"
+        "#SBATCH --nodes=1\n#SBATCH --ntasks-per-node=1\n"  # Lightning starts one process per device
+        f"{gpus}"
+        "# add --time, --partition, --account, --cpus-per-task as your cluster requires\n"
+        f"# one array task per variant; submit with: bash {plan.out}/submit.sh\n"
+        f"VARIANTS=({' '.join(names)})\n"
+        f"cd {shlex.quote(str(Path.cwd()))}\n"
+        f"exec {sweep_command} --launcher local --only \"${{VARIANTS[$SLURM_ARRAY_TASK_ID]}}\"\n")
+    index = {name: i for i, name in enumerate(names)}
+    trained = [index[s.name] for s in steps if s.trains]
+    waiting = [s for s in steps if not s.trains]
+    submit = ["#!/bin/bash", "set -euo pipefail"]
+    if trained:
+        submit.append(f"train=$(sbatch --parsable --array={','.join(map(str, trained))} {script})")
+        submit.append('echo "training tasks: $train"')
+    if waiting:
+        needs = sorted({index[s.source] for s in waiting if s.source in index})
+        dependency = (" --dependency=afterok:" + ":".join(f"${{train}}_{i}" for i in needs)) if needs else ""
+        submit.append(f"sbatch --array={','.join(str(index[s.name]) for s in waiting)}{dependency} {script}")
+    (plan.out / "submit.sh").write_text("\n".join(submit) + "\n")
+    return script
+
+
+# ------------------------------------------------------------------------------- main
+def sweep(ablation: str, out: str, scale: str = "paper", only: Optional[Sequence[str]] = None,
+          launcher: str = "local", shards: Optional[str] = None, config: Sequence[str] = ()) -> Dict[str, Any]:
+    """Run (``local``), print (``print``) or write a SLURM array for (``slurm``) every variant of
+    the ablation file; returns the sweep summary (DIR/sweep.json's content)."""
+    if launcher not in LAUNCHERS:
+        raise AblationError(f"launcher must be one of {', '.join(LAUNCHERS)}, got {launcher!r}")
+    loaded = load_ablation(ablation)
+    _progress(f"resolving {len(loaded.variants)} variants of {loaded.path} at scale {scale}")
+    plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    if launcher == "print":
+        lines = print_commands(plan)
+        print("\n".join(lines))
+        print(f"# then collect the metrics (runs nothing that finished): "
+              f"{shlex.join(['cadrecon', 'sweep', ablation, '-o', str(plan.out), '--scale', scale])}")
+    elif launcher == "slurm":
+        args = [ablation, "-o", str(plan.out), "--scale", scale]
+        args += ["--shards", str(Path(shards).resolve())] if shards else []
+        args += [a for c in config for a in ("--config", str(Path(c).resolve()))]
+        script = write_slurm(plan, args)
+        print(f"bash {plan.out / 'submit.sh'}   # submits {script}")
+    summary = rebuild_summary(plan.out, loaded, scale) if launcher != "local" else None
+    if launcher == "local":
+        statuses = LocalRunner(plan).run()
+        summary = rebuild_summary(plan.out, loaded, scale)
+        summary["statuses"] = statuses
+    return summary
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    parser = argparse.ArgumentParser(prog="cadrecon sweep", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("ablation", help="ablation file (ablations/*.yaml)")
+    parser.add_argument("-o", "--out", required=True, help="sweep folder (one folder per variant)")
+    parser.add_argument("--scale", default="paper", help="which base config of the file (paper, quickstart)")
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="these variants (and what they need)")
+    parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
+                        help="local: run here, one after another; print: print the commands; "
+                             "slurm: write a job array (default: local)")
+    parser.add_argument("--shards", default=None, help="shard folder (sets data.root)")
+    parser.add_argument("--config", action="append", default=[], metavar="FILE",
+                        help="extra config applied after the base, before the variant (repeatable)")
+    options = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        summary = sweep(options.ablation, options.out, options.scale, options.only, options.launcher,
+                        options.shards, options.config)
+    except AblationError as error:
+        parser.error(str(error))
+    if options.launcher == "local":
+        statuses = summary["statuses"]
+        width = max(map(len, statuses), default=0)
+        for name, status in statuses.items():
+            metrics = (summary["variants"].get(name) or {}).get("metrics") or {}
+            shown = "  ".join(f"{k}={metrics[k]:.4f}" for k in ("acc_cmd", "acc_param", "cd_mean", "invalid_ratio")
+                              if isinstance(metrics.get(k), (int, float)))
+            print(f"{name:<{width}}  {status:<24}  {shown}")
+        print(f"-> {Path(options.out) / SWEEP_FILE}", file=sys.stderr)
+        if any(s == "failed" for s in statuses.values()):
+            raise SystemExit(1)
