@@ -41,13 +41,22 @@ def format_metric(key: str, value: Optional[float | str]) -> str:
 
 
 @dataclass
+class Figure:
+    """A plot (PNG bytes) with its caption."""
+
+    title: str
+    png: bytes
+    caption: str = ""
+
+
+@dataclass
 class Table:
     """Rows of metrics (row name -> {column key: value}) under a caption.
 
     A value is a number (shown by ``METRIC_FORMATS``) or an already formatted string.
     ``column_labels`` names columns that ``METRIC_FORMATS`` does not; ``sections`` maps a row to
     the heading of the group it opens; ``row_classes`` marks rows (``paper``: numbers quoted from
-    the paper, ``absent``: no finished run), which the HTML styles.
+    the paper, ``absent``: no finished run), which the HTML styles. ``figure`` is shown below it.
     """
 
     title: str
@@ -57,18 +66,10 @@ class Table:
     column_labels: Dict[str, str] = field(default_factory=dict)
     sections: Dict[str, str] = field(default_factory=dict)
     row_classes: Dict[str, str] = field(default_factory=dict)
+    figure: Optional[Figure] = None
 
     def header(self, column: str) -> str:
         return self.column_labels.get(column) or METRIC_FORMATS.get(column, (column,))[0]
-
-
-@dataclass
-class Figure:
-    """A plot (PNG bytes) with its caption."""
-
-    title: str
-    png: bytes
-    caption: str = ""
 
 
 @dataclass
@@ -88,7 +89,6 @@ class Report:
     title: str
     intro: str = ""
     tables: List[Table] = field(default_factory=list)
-    figures: List[Figure] = field(default_factory=list)
     gallery: List[GalleryItem] = field(default_factory=list)
     appendix: Dict[str, str] = field(default_factory=dict)  # heading -> preformatted text
 
@@ -138,23 +138,22 @@ def write_report(report: Report, out: str | Path) -> Dict[str, Path]:
     images_dir.mkdir(parents=True, exist_ok=True)
 
     md = [f"# {report.title}", "", report.intro, ""]
-    for table in report.tables:
-        md += _markdown_table(table)
-
     body = [f"<h1>{html.escape(report.title)}</h1>"]
     body += [f"<p>{html.escape(paragraph)}</p>" for paragraph in report.intro.split("\n\n")]
+    figures = 0
     for table in report.tables:
+        md += _markdown_table(table)
         body.append(_html_table(table))
         if table.note:
             body.append(f"<p class='note'>{html.escape(table.note)}</p>")
-
-    for index, figure in enumerate(report.figures):
-        name = f"figure{index:02d}.png"
-        (images_dir / name).write_bytes(figure.png)
-        md += [f"## {figure.title}", "", f"![{figure.title}](images/{name})", "", figure.caption, ""]
-        uri = "data:image/png;base64," + base64.b64encode(figure.png).decode()
-        body.append(f"<h2>{html.escape(figure.title)}</h2><img class='plot' src={uri!r}>"
-                    f"<p class='note'>{html.escape(figure.caption)}</p>")
+        if table.figure is not None:
+            figure, name = table.figure, f"figure{figures:02d}.png"
+            figures += 1
+            (images_dir / name).write_bytes(figure.png)
+            md += [f"![{figure.title}](images/{name})", "", figure.caption, ""]
+            uri = "data:image/png;base64," + base64.b64encode(figure.png).decode()
+            body.append(f"<img class='plot' alt={html.escape(figure.title)!r} src={uri!r}>"
+                        f"<p class='note'>{html.escape(figure.caption)}</p>")
 
     if report.gallery:
         md += ["## Reconstructions", ""]
