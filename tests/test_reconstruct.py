@@ -1,7 +1,8 @@
 """``cadrecon reconstruct`` end to end: a quickstart-style checkpoint (the tiny test model, trained
 one step by a Lightning Trainer and saved as ``cadrecon fit`` saves it) reconstructs rendered
 frames of a held-out DeepCAD model, with cameras in each supported format, without cameras, and
-from an mp4 of the frames; STEP and STL re-import; every bad input gets its clear error."""
+from an mp4 of the frames; STEP and STL re-import; every bad input gets its clear error.
+Tests that need the checkpoint are ``slow``: its fixture trains and saves the model (about 10 s of CPU)."""
 
 from __future__ import annotations
 
@@ -127,6 +128,7 @@ def check_outputs(result, out: Path) -> dict:
     return summary
 
 
+@pytest.mark.slow
 def test_reconstruct_with_cadrecon_cameras(tiny_checkpoint, held_out, tmp_path):
     cameras = write_ours(tmp_path / "cameras.json", held_out.K, held_out.E, held_out.names, (FRAME_SIZE, FRAME_SIZE))
     result = reconstruct(str(tiny_checkpoint), str(tmp_path / "out"), images=[str(held_out.folder)],
@@ -157,6 +159,7 @@ def test_colmap_and_transforms_give_the_same_cameras_as_our_json(tiny_checkpoint
             runs["ours"]["cameras"]["normalization"]["scale"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_reconstruct_without_cameras_uses_the_no_camera_token(tiny_checkpoint, held_out, tmp_path):
     result = reconstruct(str(tiny_checkpoint), str(tmp_path / "out"), images=[str(held_out.folder)], views=5)
     summary = check_outputs(result, tmp_path / "out")
@@ -165,6 +168,7 @@ def test_reconstruct_without_cameras_uses_the_no_camera_token(tiny_checkpoint, h
     assert len(summary["views"]) == 5
 
 
+@pytest.mark.slow
 def test_reconstruct_from_an_mp4_of_the_frames(tiny_checkpoint, held_out, tmp_path):
     frames = [np.asarray(Image.open(held_out.folder / name)) for name in held_out.names]
     write_video(tmp_path / "turntable.mp4", frames)
@@ -180,6 +184,7 @@ def test_reconstruct_from_an_mp4_of_the_frames(tiny_checkpoint, held_out, tmp_pa
     assert check_outputs(result, tmp_path / "posed")["cameras"]["used_by_model"]
 
 
+@pytest.mark.slow
 def test_valid_prediction_writes_step_and_stl_that_reimport(tiny_checkpoint, held_out, tmp_path, monkeypatch,
                                                             capsys):
     """The export path on a known valid program: the untrained model's decoding is replaced by the
@@ -211,6 +216,7 @@ def test_valid_prediction_writes_step_and_stl_that_reimport(tiny_checkpoint, hel
     assert (panel.min(axis=-1) < 200).mean() > 0.05 and (panel == 225).all(axis=-1).mean() < 0.01
 
 
+@pytest.mark.slow
 def test_no_valid_solid_still_writes_program_preview_and_summary(tiny_checkpoint, held_out, tmp_path, monkeypatch,
                                                                  capsys):
     from cadrecon.models.module import CadReconModule
@@ -252,6 +258,7 @@ def _saved(path: Path, checkpoint) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_bad_checkpoints_fail_clearly(tiny_checkpoint, tmp_path):
     import argparse
 
@@ -278,6 +285,7 @@ def test_bad_checkpoints_fail_clearly(tiny_checkpoint, tmp_path):
         load_model(str(tiny_checkpoint), "gpu")
 
 
+@pytest.mark.slow
 def test_bad_inputs_fail_clearly(tiny_checkpoint, held_out, tmp_path, capsys):
     ckpt = str(tiny_checkpoint)
     (tmp_path / "blank.png").write_bytes(b"")
