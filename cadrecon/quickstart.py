@@ -18,7 +18,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Iterator, List, Optional
 
 import numpy as np
 
@@ -33,18 +33,23 @@ def _step(index: int, total: int, text: str) -> None:
     print(f"\n[{index}/{total}] {text}", file=sys.stderr, flush=True)
 
 
+def split_samples(shards: Path, split: str, frames: Optional[List[int]] = ()) -> Iterator[Any]:
+    """Every sample of ``split`` in shard order, decoding only ``frames`` (None: all of them)."""
+    from cadrecon.data.reading import SplitShards, decode_sample, iter_tar_samples
+
+    for path in SplitShards.from_manifest(shards, split).paths:
+        for raw in iter_tar_samples(path):
+            yield decode_sample(raw, frames=None if frames is None else list(frames))
+
+
 def most_common_program(shards: Path) -> np.ndarray:
     """The training split's most frequent program (the baseline's constant prediction)."""
-    from cadrecon.data.reading import decode_sample, iter_tar_samples, split_shards
-
     counts: Counter = Counter()
     first: Dict[bytes, np.ndarray] = {}
-    for shard in split_shards(shards, "train"):
-        for raw in iter_tar_samples(shard):
-            vec = decode_sample(raw, frames=[]).cad
-            key = vec.astype(np.int16).tobytes()
-            counts[key] += 1
-            first.setdefault(key, vec)
+    for sample in split_samples(shards, "train"):
+        key = sample.cad.astype(np.int16).tobytes()
+        counts[key] += 1
+        first.setdefault(key, sample.cad)
     if not counts:
         raise ValueError(f"no training samples in {shards}")
     return first[counts.most_common(1)[0][0]]
@@ -54,55 +59,49 @@ def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed
     """Metrics of predicting ``program`` for every test sample, by the same protocol as the model."""
     import torch
 
-    from cadrecon.data.batch import pad_program
-    from cadrecon.data.reading import decode_sample, iter_tar_samples, split_shards
+    from cadrecon.cad.deepcad_io import pad_vector
     from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 
     metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed)
     try:
-        for shard in split_shards(shards, "test"):
-            for raw in iter_tar_samples(shard):
-                sample = decode_sample(raw, frames=[])
-                metrics.update([program], torch.from_numpy(pad_program(sample.cad))[None],
-                               points=torch.from_numpy(sample.points)[None], ids=[sample.id])
+        for sample in split_samples(shards, "test"):
+            metrics.update([program], torch.from_numpy(pad_vector(sample.cad))[None],
+                           points=torch.from_numpy(sample.points)[None], ids=[sample.id])
         values = metrics.compute_flat()
     finally:
         metrics.close()
     return {k: finite_or_none(float(v)) for k, v in values.items()}
 
 
-def gallery(cli, shards: Path, n_items: int) -> List[Any]:
+def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> List[Any]:
     """Predictions for the first test samples, rendered beside their input views."""
-    from cadrecon.data.reading import decode_sample, iter_tar_samples, split_shards
     from cadrecon.eval.report import GalleryItem
     from cadrecon.eval.visualize import render_program
 
-    predictions = cli.trainer.predict(cli.model, datamodule=cli.datamodule, ckpt_path="best")
+    predictions = cli.trainer.predict(cli.model, datamodule=cli.datamodule, ckpt_path=checkpoint)
     by_id = {}
     for batch in predictions:
         for i, sample_id in enumerate(batch["id"]):
             by_id[sample_id] = (batch["programs"][i], batch["view_index"][i].tolist(),
                                 batch["view_weights"][i].tolist())
     items = []
-    for shard in split_shards(shards, "test"):
-        for raw in iter_tar_samples(shard):
-            if len(items) == n_items:
-                return items
-            sample = decode_sample(raw)
-            if sample.id not in by_id:
-                continue
-            program, views, weights = by_id[sample.id]
-            views = [v for v in views if v >= 0]
-            # both solids from the first input camera, so any misalignment is visible
-            camera = (sample.intrinsics[views[0]], sample.extrinsics[views[0]])
-            size = sample.images.shape[1:3]
-            items.append(GalleryItem(
-                title=sample.id,
-                views=[sample.images[v] for v in views],
-                view_captions=[f"frame {v}, w={w:.2f}" for v, w in zip(views, weights)],
-                prediction=render_program(program, *camera, size),
-                ground_truth=render_program(sample.cad, *camera, size),
-                caption=f"{len(program)} predicted rows vs {len(sample.cad)} in the GT program"))
+    for sample in split_samples(shards, "test", frames=None):
+        if len(items) == n_items:
+            break
+        if sample.id not in by_id:
+            continue
+        program, views, weights = by_id[sample.id]
+        views = [v for v in views if v >= 0]
+        # both solids from the first input camera, so any misalignment is visible
+        camera = (sample.intrinsics[views[0]], sample.extrinsics[views[0]])
+        size = sample.images.shape[1:3]
+        items.append(GalleryItem(
+            title=sample.id,
+            views=[sample.images[v] for v in views],
+            view_captions=[f"frame {v}, w={w:.2f}" for v, w in zip(views, weights)],
+            prediction=render_program(program, *camera, size),
+            ground_truth=render_program(sample.cad, *camera, size),
+            caption=f"{len(program)} predicted rows vs {len(sample.cad)} in the GT program"))
     return items
 
 
@@ -127,7 +126,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 600, seed: int = 0, c
 
     _step(2, 5, f"training {config_path.name} -> {train_dir}")
     overrides = [f"--data.root={shards}", f"--trainer.default_root_dir={train_dir}",
-                 f"--trainer.logger.init_args.save_dir={train_dir}", f"--seed_everything={seed}"]
+                 f"--trainer.logger.init_args.save_dir={train_dir}", f"--checkpoint.dirpath={train_dir / 'checkpoints'}",
+                 f"--seed_everything={seed}"]
     if max_steps is not None:
         overrides.append(f"--trainer.max_steps={max_steps}")
     last = train_dir / "checkpoints" / "last.ckpt"
@@ -136,8 +136,11 @@ def quickstart(out: str = "runs/quickstart", models: int = 600, seed: int = 0, c
         print(f"resuming from {last}", file=sys.stderr)
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=str(last) if last.is_file() else None)
 
-    _step(3, 5, "testing the best checkpoint on the test split (8 views chosen by GAD)")
-    tested = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path="best")[0]
+    checkpoints = cli.trainer.checkpoint_callback
+    # the best validated checkpoint; the last one when training stopped before any validation
+    chosen = checkpoints.best_model_path or checkpoints.last_model_path
+    _step(3, 5, f"testing {Path(chosen).name} on the test split (8 views chosen by GAD)")
+    tested = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=chosen)[0]
     model_metrics = {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()}
 
     _step(4, 5, "scoring the baseline: the training set's most common program for every test model")
@@ -159,7 +162,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 600, seed: int = 0, c
         tables=[Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
                                      "Most common training program": result["details"]["baseline"]},
                       columns=REPORTED)],
-        gallery=gallery(cli, shards, gallery_items),
+        gallery=gallery(cli, shards, gallery_items, chosen),
         appendix={"Configuration": config_path.read_text()})
     paths = write_report(report, out)
     print(json.dumps({k: result[k] for k in ("model", "baseline")}, indent=2))

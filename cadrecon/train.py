@@ -65,12 +65,16 @@ def run_lightning_cli(argv: List[str], run: bool = True) -> CadReconCLI:
     and run it; returns the CLI with its model, datamodule and trainer."""
     # wandb stays offline unless the user configured it (WANDB_MODE / WANDB_API_KEY).
     os.environ.setdefault("WANDB_MODE", "offline")
-    return CadReconCLI(
-        CadReconModule,
-        ShardDataModule,
-        # None when called as the console script: LightningCLI then reads sys.argv itself
-        args=None if argv == sys.argv[1:] else argv,
-        run=run,
-        seed_everything_default=0,
-        save_config_kwargs={"overwrite": True},
-    )
+    # LightningCLI reads sys.argv (and DDP re-launches the script with it), so a programmatic
+    # call (the quickstart) presents its arguments there too.
+    saved, sys.argv = sys.argv, [sys.argv[0], *argv]
+    try:
+        return CadReconCLI(
+            CadReconModule,
+            ShardDataModule,
+            run=run,
+            seed_everything_default=0,
+            save_config_kwargs={"overwrite": True},
+        )
+    finally:
+        sys.argv = saved
