@@ -132,7 +132,8 @@ def stage_timings(frames: int, work: Path) -> dict:
 
 
 def to_markdown(geometry: dict, stages: dict, frames: int) -> str:
-    lines = [f"# reconstruct benchmark ({datetime.date.today()}, {platform.node()}, {platform.processor() or platform.machine()})",
+    machine = platform.processor() or platform.machine()
+    lines = [f"# reconstruct benchmark ({datetime.date.today()}, {platform.node()}, {machine})",
              "", "`python benchmarks/bench_reconstruct.py`", "",
              f"{os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at the end (a shared machine: "
              "wall times scale with it)", "", "## Training-view statistics", "",
@@ -141,7 +142,8 @@ def to_markdown(geometry: dict, stages: dict, frames: int) -> str:
              "| bounding-sphere radius (model units) | {p10} | {median} | {p90} |".format(**geometry["radius"]),
              "| object box long side / image side | {p10} | {median} | {p90} |".format(**geometry["box_fill"]),
              "", f"Radius range {geometry['radius']['min']}..{geometry['radius']['max']}.", "",
-             f"## Stage times (s, CPU, 1 torch thread; {frames} candidate frames of 224 px, quickstart model at 112 px, "
+             f"## Stage times (s, CPU, 1 torch thread; {frames} candidate frames of 224 px, quickstart model at "
+             "112 px, "
              "second run in the process)", ""]
     stage_names = list(next(iter(stages.values()))["timings_s"])
     lines += ["| input | " + " | ".join(stage_names) + " | total | views | solid |",

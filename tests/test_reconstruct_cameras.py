@@ -55,7 +55,8 @@ def write_colmap(folder, K, E, names, model="PINHOLE", extra=(), size=(WIDTH, HE
     params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *extra]
     (folder / "cameras.txt").write_text("# Camera list\n" + f"1 {model} {size[0]} {size[1]} " +
                                         " ".join(f"{p:.17g}" for p in params) + "\n")
-    lines = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
     for i, (e, name) in enumerate(zip(E, names)):
         q = matrix_to_quaternion_wxyz(e[:, :3])
         lines.append(" ".join([str(i + 1), *(f"{v:.17g}" for v in [*q, *e[:, 3]]), "1", name]))

@@ -65,7 +65,8 @@ def test_centred_view_is_the_camera_it_claims(part, renderer):
     assert np.abs(offset).max() < 0.3
     # centred, and filling the view as in training
     ys, xs = np.nonzero(seen)
-    assert abs((xs.min() + xs.max()) / 2 - (SIZE - 1) / 2) <= 2.5 and abs((ys.min() + ys.max()) / 2 - (SIZE - 1) / 2) <= 2.5
+    middle = (SIZE - 1) / 2
+    assert abs((xs.min() + xs.max()) / 2 - middle) <= 2.5 and abs((ys.min() + ys.max()) / 2 - middle) <= 2.5
     long_side = max(np.ptp(xs), np.ptp(ys)) + 1
     assert long_side == pytest.approx(TRAINING_BOX_FILL * SIZE, abs=3)
 

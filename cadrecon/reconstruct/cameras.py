@@ -65,7 +65,7 @@ log = logging.getLogger(__name__)
 
 OUR_FORMAT = "cadrecon-cameras/1"
 # Median bounding-sphere radius of the 21 DeepCAD fixture models, normalized as DeepCAD does
-# (max |coord| = 0.75; range 0.38..1.07; benchmarks/bench_reconstruct.py --geometry).
+# (max |coord| = 0.75; range 0.38..1.07; benchmarks/results/reconstruct.md).
 TRAINING_RADIUS = 0.76
 # COLMAP camera models: name -> parameter names (the first are the pinhole ones)
 COLMAP_MODELS: Dict[str, Tuple[str, ...]] = {

@@ -70,8 +70,9 @@ def _read(path: Path) -> Dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - torch.load raises anything from KeyError to EOFError on non-checkpoints
         refused = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
         if refused:
-            raise ReconstructError(f"checkpoint {path}: holds a {refused.group(1)} object, which torch.load("
-                                   f"weights_only=True) refuses; only tensors and plain containers are accepted") from exc
+            raise ReconstructError(f"checkpoint {path}: holds a {refused.group(1)} object, which "
+                                   f"torch.load(weights_only=True) refuses; only tensors and plain containers "
+                                   f"are accepted") from exc
         raise ReconstructError(f"checkpoint {path}: not a PyTorch checkpoint ({type(exc).__name__})") from exc
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         found = [str(k) for k in checkpoint][:6] if isinstance(checkpoint, dict) else type(checkpoint).__name__

@@ -166,8 +166,9 @@ def read_video(path: str, max_frames: int = MAX_FRAMES, frame_numbers: Optional[
         candidates = sorted(set(int(n) for n in frame_numbers))
         outside = [n for n in candidates if not 0 <= n < count]
         if outside:
+            more = f" and {len(outside) - 1} more" if len(outside) > 1 else ""
             raise ReconstructError(f"video {path} has {count} frames (0..{count - 1}), but cameras are given for "
-                                   f"frame {outside[0]}" + (f" and {len(outside) - 1} more" if len(outside) > 1 else ""))
+                                   f"frame {outside[0]}{more}")
     wanted = evenly_spaced(candidates, max_frames)
     last = wanted[-1]
     keep = set(wanted)

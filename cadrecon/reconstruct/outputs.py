@@ -72,8 +72,6 @@ def program_geometry(vec: np.ndarray) -> ProgramGeom:
 
 def describe_program(vec: np.ndarray) -> Dict[str, Any]:
     """The content of ``program.json`` (module doc) for an unpadded (N, 17) program."""
-    from cadrecon.cad.errors import CadError
-
     rows = np.asarray(vec, dtype=np.int64)
     commands: List[Dict[str, Any]] = []
     for i, row in enumerate(rows):
@@ -97,7 +95,7 @@ def describe_program(vec: np.ndarray) -> Dict[str, Any]:
     }
     try:
         geometry = program_geometry(rows)
-    except CadError as exc:
+    except ValueError as exc:  # CadError (InvalidVector, ...) is a ValueError
         description["extrusions"] = None
         description["structure_error"] = str(exc)
         return description

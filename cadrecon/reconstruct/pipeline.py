@@ -245,7 +245,12 @@ def reconstruct(ckpt: str, out: str, images: Optional[Sequence[str]] = None, vid
         else:
             caption = f"no valid solid: the program does not build ({solid.status}: {solid.reason})"
         with timer.stage("preview"):
-            rendered = render_solid(solid.files["stl"]) if "stl" in solid.files else None
+            rendered = None
+            if "stl" in solid.files:
+                try:
+                    rendered = render_solid(solid.files["stl"])
+                except (ValueError, IndexError, OSError) as exc:  # e.g. an invalid shape's empty mesh
+                    log.warning("the solid could not be rendered for the preview (%s)", exc)
             write_preview(out_dir / "preview.png", rendered, caption, [view_images[c] for c in chosen],
                           [f"{f.name}  w={w:.2f}" for f, w in zip(chosen_frames, weights)])
 

@@ -35,7 +35,7 @@ from cadrecon.reconstruct.inputs import Frame
 log = logging.getLogger(__name__)
 
 # Median over the 21 DeepCAD fixture models x 12 trajectory views (p10 0.59, p90 0.83) of the
-# object's image box's longer side / the image side (benchmarks/bench_reconstruct.py --geometry).
+# object's image box's longer side / the image side (benchmarks/results/reconstruct.md).
 TRAINING_BOX_FILL = 0.75
 BORDER_FRACTION = 0.02  # border ring width, of the shorter image side (at least 2 px)
 MIN_BACKGROUND_TOLERANCE = 12.0  # RGB distance (of 441) that always counts as background
