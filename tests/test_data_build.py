@@ -21,7 +21,7 @@ from scipy.ndimage import binary_dilation, binary_erosion
 
 from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT
 from cadrecon.data.build import BuildError, BuildSettings, build_shards, merge_manifests, model_seed
-from cadrecon.data.sources import DeepCADSource, ModelRef, SourceModel, hash_split, shard_key
+from cadrecon.data.sources import DeepCADSource, ModelRef, SourceModel, SynthSource, hash_split, shard_key
 
 ROOT = Path(__file__).resolve().parents[1]
 CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
@@ -126,21 +126,56 @@ def test_programs_and_points_match_deepcad(egl_build: Path) -> None:
         assert chamfer_distance(load_npy(members["points.npy"]), reference_points) < 1e-3
 
 
-def test_gt_points_project_inside_every_silhouette(egl_build: Path) -> None:
+def assert_points_inside_silhouettes(samples: dict[str, dict[str, bytes]], views: int, size: int) -> None:
+    """GT points projected with the stored K[R|t] land on the object's pixels (1 px tolerance) in
+    every view: surface points are inside the silhouette whatever occludes them."""
     from cadrecon.render.cameras import project_points
 
-    structure = np.ones((3, 3), dtype=bool)  # 1 px tolerance
-    for key, members in read_samples(egl_build).items():
+    structure = np.ones((3, 3), dtype=bool)
+    for key, members in samples.items():
         points = load_npy(members["points.npy"]).astype(np.float64)
         pixels, depth = project_points(points, load_npy(members["intrinsics.npy"]), load_npy(members["extrinsics.npy"]))
         assert (depth > 0).all()
-        for view in range(SETTINGS.views):
+        for view in range(views):
             mask = binary_dilation(foreground(members[f"{view:03d}.png"]), structure)
             u, v = np.round(pixels[view]).astype(int).T  # integer pixel coordinates are pixel centres
-            inside = (u >= 0) & (u < SETTINGS.size) & (v >= 0) & (v < SETTINGS.size)
+            inside = (u >= 0) & (u < size) & (v >= 0) & (v < size)
             hit = np.zeros(len(points), dtype=bool)
             hit[inside] = mask[v[inside], u[inside]]
             assert hit.mean() >= 0.995, f"{key} view {view}: {hit.mean():.4f} of the points inside the silhouette"
+
+
+def test_gt_points_project_inside_every_silhouette(egl_build: Path) -> None:
+    assert_points_inside_silhouettes(read_samples(egl_build), SETTINGS.views, SETTINGS.size)
+
+
+def test_synth_build_uses_the_generator_and_the_vector_solid(tmp_path: Path) -> None:
+    from cadrecon.cad.synth import SynthConfig, synthesize
+
+    settings = BuildSettings(views=4, size=84, shard_size=3, seed=2)
+    manifest = build_shards(SynthSource(5, seed=2, preset="quickstart"), tmp_path, settings, workers=2,
+                            progress=False)
+    assert manifest["models"] == {"in": 5, "written": 5, "rejected": 0, "failed": 0}
+    samples = read_samples(tmp_path)
+    for index in range(5):
+        program = synthesize(index, 2, SynthConfig.preset("quickstart"))
+        members = samples[shard_key(program.id)]
+        np.testing.assert_array_equal(load_npy(members["cad.npy"]), program.vector)
+        meta = json.loads(members["meta.json"])
+        assert meta["gt_solid"] == "quantized" and meta["source_info"]["index"] == index
+        assert meta["split"] == hash_split(program.id)
+    assert_points_inside_silhouettes(samples, settings.views, settings.size)
+
+
+def test_command_line_options_are_checked() -> None:
+    from cadrecon.data.commands import build
+
+    with pytest.raises(ValueError, match="needs -n"):
+        build(source="synth", out="unused")
+    with pytest.raises(ValueError, match="needs --root"):
+        build(source="deepcad", out="unused")
+    with pytest.raises(ValueError, match="options of --source synth"):
+        build(source="deepcad", out="unused", root=str(CAD_JSON), n=3)
 
 
 def test_egl_and_raycast_builds_agree(egl_build: Path, raycast_build: Path) -> None:
@@ -186,6 +221,7 @@ def test_rerun_with_other_settings_is_refused(egl_build: Path) -> None:
                      progress=False)
 
 
+@pytest.mark.slow
 def test_sigkill_midway_then_rerun_equals_a_clean_build(egl_build: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
     command = [sys.executable, "-m", "cadrecon.cli", "data", "build", "--source", "deepcad", "--root", str(CAD_JSON),
@@ -222,6 +258,7 @@ def test_sigkill_midway_then_rerun_equals_a_clean_build(egl_build: Path, tmp_pat
     assert read_samples(out) == read_samples(egl_build)
 
 
+@pytest.mark.slow
 def test_parts_merge_into_the_unparted_build(egl_build: Path, tmp_path: Path) -> None:
     source = DeepCADSource(str(CAD_JSON))
     first, second = tmp_path / "part0", tmp_path / "part1"

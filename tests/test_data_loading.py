@@ -144,6 +144,51 @@ def test_webdataset_reads_the_shards(shards: Path) -> None:
     assert samples[0]["meta.json"]["split"] == "test"  # decoded by webdataset
 
 
+class BatchRecorder:
+    """A minimal LightningModule that records which batches it trained on."""
+
+    @staticmethod
+    def make():
+        import lightning.pytorch as pl
+
+        class Recorder(pl.LightningModule):
+            def __init__(self) -> None:
+                super().__init__()
+                self.weight = torch.nn.Parameter(torch.zeros(1))
+                self.seen: list = []
+
+            def training_step(self, batch, batch_idx):
+                self.seen.append((self.current_epoch, batch["id"], batch["view_index"].tolist()))
+                return (self.weight * batch["images"].mean()).sum()
+
+            def configure_optimizers(self):
+                return torch.optim.SGD(self.parameters(), lr=0.1)
+
+        return Recorder()
+
+
+@pytest.mark.parametrize("stop_step", [4, 6])  # mid-epoch, and the last batch of the first epoch
+def test_lightning_resume_continues_with_the_next_batch(shards: Path, tmp_path: Path, stop_step: int) -> None:
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    def trainer(**options) -> pl.Trainer:
+        return pl.Trainer(accelerator="cpu", devices=1, max_epochs=2, logger=False, enable_progress_bar=False,
+                          enable_model_summary=False, num_sanity_val_steps=0, **options)
+
+    uninterrupted = BatchRecorder.make()
+    trainer(enable_checkpointing=False).fit(uninterrupted, datamodule=datamodule(shards))
+    assert len(uninterrupted.seen) == 12  # 2 epochs of 6 batches
+
+    interrupted = BatchRecorder.make()
+    checkpoints = ModelCheckpoint(dirpath=tmp_path, every_n_train_steps=stop_step, save_top_k=-1)
+    trainer(max_steps=stop_step, callbacks=[checkpoints]).fit(interrupted, datamodule=datamodule(shards))
+    resumed = BatchRecorder.make()
+    trainer(enable_checkpointing=False).fit(resumed, datamodule=datamodule(shards),
+                                            ckpt_path=str(next(tmp_path.glob("*.ckpt"))))
+    assert interrupted.seen + resumed.seen == uninterrupted.seen
+
+
 # ----------------------------------------------------------------------- damaged shards
 def damaged_copy(shards: Path, tmp_path: Path) -> Path:
     out = tmp_path / "damaged"
@@ -224,7 +269,8 @@ for epoch in range(2):
         dist.all_reduce(step)  # as a DDP step does: a rank with an extra batch would wait here forever
         ids.append(batch["id"])
     epochs.append(ids)
-evals = {split: [i for b in dm._eval_loader(split) for i in b["id"]] for split in ("validation", "test")}
+evals = {split: [i for b in loader() for i in b["id"]]
+         for split, loader in (("validation", dm.val_dataloader), ("test", dm.test_dataloader))}
 dist.barrier()
 with open(os.path.join(out, f"rank{rank}.json"), "w") as f:
     json.dump({"train": epochs, "eval": evals}, f)
@@ -238,6 +284,7 @@ def free_port() -> str:
         return str(s.getsockname()[1])
 
 
+@pytest.mark.slow
 @pytest.mark.ddp
 def test_two_process_ddp_is_even_disjoint_and_exact(shards: Path, tmp_path: Path) -> None:
     environment = {**os.environ, "WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": free_port()}

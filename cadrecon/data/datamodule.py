@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import lightning.pytorch as pl
 import numpy as np
@@ -101,17 +101,32 @@ class TrainStream(IterableDataset):
 class EpochLoader(DataLoader):
     """A loader over a :class:`TrainStream` that tells the stream which epoch each pass is.
 
-    Lightning builds the training loader once and iterates it every epoch; each pass must draw
-    new views and a new shard order, and only the first pass after a resume skips batches.
+    Lightning builds the training loader once and iterates it once per epoch (the first time
+    while setting up, before the epoch begins); each pass must draw new views and a new shard
+    order. Passes count up from ``first_epoch``. A resumed run passes the position its checkpoint
+    recorded (``resume_position()``, taken at the first pass: ``{"epoch", "batches_done"}``): the
+    first pass continues that epoch after its last finished batch, or, when the epoch was
+    finished (a checkpoint after its last batch), is the next epoch. The trainer's epoch counter
+    cannot say which, since it still shows the finished epoch when the first pass starts.
     Workers are not persistent, so each pass's workers start from the stream as it is then.
     """
 
-    def __init__(self, dataset: TrainStream, first_epoch: int, **kwargs: Any) -> None:
+    def __init__(self, dataset: TrainStream, first_epoch: int = 0,
+                 resume_position: Callable[[], Dict[str, int]] = dict, **kwargs: Any) -> None:
         super().__init__(dataset, batch_size=None, **kwargs)
-        self._next_epoch = first_epoch
+        self._next_epoch: Optional[int] = None
+        self._first_epoch, self._resume_position = first_epoch, resume_position
 
     def __iter__(self):
-        self.dataset.epoch = self._next_epoch
+        skip = 0
+        if self._next_epoch is None:
+            resume = self._resume_position()
+            self._next_epoch = self._first_epoch
+            if resume:
+                done = resume["batches_done"] >= self.dataset.batches_per_rank
+                self._next_epoch = resume["epoch"] + 1 if done else resume["epoch"]
+                skip = 0 if done else resume["batches_done"]
+        self.dataset.epoch, self.dataset.skip_batches = self._next_epoch, skip
         self._next_epoch += 1
         iterator = super().__iter__()  # workers receive a copy of the stream as it is now
         self.dataset.skip_batches = 0
@@ -224,11 +239,12 @@ class ShardDataModule(pl.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         trainer = getattr(self, "trainer", None)
-        epoch = trainer.current_epoch if trainer is not None else 0
-        skip = self._resume_position.get("batches_done", 0) if self._resume_position.get("epoch") == epoch else 0
-        self._resume_position = {}
-        stream = self.train_stream(epoch, skip)
-        return EpochLoader(stream, first_epoch=epoch, num_workers=self.hparams.num_workers)
+        return EpochLoader(self.train_stream(), trainer.current_epoch if trainer is not None else 0,
+                           self._take_resume_position, num_workers=self.hparams.num_workers)
+
+    def _take_resume_position(self) -> Dict[str, int]:
+        position, self._resume_position = self._resume_position, {}
+        return position
 
     def _eval_loader(self, split: str) -> DataLoader:
         return DataLoader(self.eval_stream(split), batch_size=None, num_workers=self.hparams.num_workers)
