@@ -12,7 +12,7 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
           root: Optional[str] = None, split_file: Optional[str] = None, seed: int = 0, views: int = 36,
           size: int = 224, renderer: str = "egl", shard_size: int = 256, workers: int = 2,
           timeout: float = 120.0, parts: int = 1, part: int = 0, png_compression: int = 6,
-          progress: bool = True) -> Dict[str, Any]:
+          split_fractions: Optional[List[float]] = None, progress: bool = True) -> Dict[str, Any]:
     """Benchmark shards of a source -> OUT/{split}-{index:06d}.tar + OUT/manifest.json.
 
     Every model gets VIEWS renders at SIZE x SIZE along a hand-held orbit, its program and 8096
@@ -23,12 +23,13 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
     from cadrecon.data.build import BuildSettings, build_shards
     from cadrecon.data.sources import build_source
 
+    splitting: Dict[str, Any] = {} if split_fractions is None else {"split_fractions": tuple(split_fractions)}
     if source == "synth":
         if n is None:
             raise ValueError("--source synth needs -n (the number of models)")
         if root is not None or split_file is not None:
             raise ValueError("--root and --split-file are options of --source deepcad")
-        kwargs: Dict[str, Any] = {"n": n, "seed": seed}
+        kwargs: Dict[str, Any] = {"n": n, "seed": seed, **splitting}
         if preset is not None:
             kwargs["preset"] = preset
         model_source = build_source("synth", **kwargs)
@@ -37,7 +38,9 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
             raise ValueError("--source deepcad needs --root (a cad_json or cad_vec folder)")
         if n is not None or preset is not None:
             raise ValueError("-n and --preset are options of --source synth")
-        model_source = build_source("deepcad", root=root, split_file=split_file)
+        if split_file is not None and split_fractions is not None:
+            raise ValueError("--split-fractions and --split-file exclude each other")
+        model_source = build_source("deepcad", root=root, split_file=split_file, **splitting)
     else:
         raise ValueError(f"unknown source {source!r}; known: {', '.join(SOURCE_NAMES)}")
     settings = BuildSettings(views=views, size=size, renderer=renderer, shard_size=shard_size, seed=seed,
@@ -70,6 +73,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--root", default=None, help="deepcad: cad_json (or cad_vec) folder, searched recursively")
     parser.add_argument("--split-file", dest="split_file", default=None,
                         help="deepcad: train_val_test_split.json (default: 90/5/5 by a hash of the id)")
+    parser.add_argument("--split-fractions", dest="split_fractions", type=float, nargs=3, default=None,
+                        metavar=("TRAIN", "VAL", "TEST"),
+                        help="train/validation/test shares of the hash split (default: 0.9 0.05 0.05)")
     parser.add_argument("--seed", type=int, default=0, help="seed of programs, trajectories, points (default: %(default)s)")
     parser.add_argument("--views", type=int, default=36, help="frames per model (default: %(default)s)")
     parser.add_argument("--size", type=int, default=224, help="image side in pixels (default: %(default)s)")

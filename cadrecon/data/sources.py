@@ -144,9 +144,12 @@ class DeepCADSource:
 
     name = "deepcad"
 
-    def __init__(self, root: str, split_file: Optional[str] = None) -> None:
+    def __init__(self, root: str, split_file: Optional[str] = None,
+                 split_fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS) -> None:
         self.root = Path(root)
         self.split_file = None if split_file is None else Path(split_file)
+        self.split_fractions = tuple(float(f) for f in split_fractions)
+        hash_split("", self.split_fractions)  # bad fractions fail here, not per model
         if not self.root.is_dir():
             raise FileNotFoundError(f"DeepCAD root folder not found: {self.root}")
         self._listing: Dict[str, int] = {}
@@ -154,7 +157,7 @@ class DeepCADSource:
     def describe(self) -> Dict[str, Any]:
         return {"name": self.name, "root": str(self.root.resolve()),
                 "split_file": None if self.split_file is None else str(self.split_file.resolve()),
-                **self._listing}
+                "split_fractions": list(self.split_fractions), **self._listing}
 
     def models(self) -> Tuple[List[ModelRef], List[SourceRejection]]:
         from cadrecon.cad.deepcad_io import deepcad_id, read_split
@@ -180,7 +183,7 @@ class DeepCADSource:
                              "unlisted": sum(1 for i in by_id if i not in listed)}
             splits = {i: listed[i] for i in by_id if i in listed}
         else:
-            splits = {i: hash_split(i) for i in by_id}
+            splits = {i: hash_split(i, self.split_fractions) for i in by_id}
 
         refs = []
         for model_id in sorted(splits):
@@ -221,21 +224,26 @@ class SynthSource:
 
     name = "synth"
 
-    def __init__(self, n: int, seed: int = 0, preset: str = "default") -> None:
+    def __init__(self, n: int, seed: int = 0, preset: str = "default",
+                 split_fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS) -> None:
         from cadrecon.cad.synth import SynthConfig
 
         if n < 1 or seed < 0:
             raise ValueError(f"synth needs n >= 1 and seed >= 0, got n={n}, seed={seed}")
         SynthConfig.preset(preset)  # an unknown preset fails here, not in every worker
+        hash_split("", split_fractions)  # bad fractions fail here, not per model
         self.n, self.seed, self.preset = n, seed, preset
+        self.split_fractions = tuple(float(f) for f in split_fractions)
 
     def describe(self) -> Dict[str, Any]:
-        return {"name": self.name, "n": self.n, "seed": self.seed, "preset": self.preset}
+        return {"name": self.name, "n": self.n, "seed": self.seed, "preset": self.preset,
+                "split_fractions": list(self.split_fractions)}
 
     def models(self) -> Tuple[List[ModelRef], List[SourceRejection]]:
         from cadrecon.cad.synth import program_id
 
-        refs = [ModelRef(program_id(self.seed, i), hash_split(program_id(self.seed, i)), i) for i in range(self.n)]
+        refs = [ModelRef(program_id(self.seed, i), hash_split(program_id(self.seed, i), self.split_fractions), i)
+                for i in range(self.n)]
         return sorted(refs, key=lambda r: r.id), []
 
     def load(self, ref: ModelRef) -> SourceModel:
