@@ -274,7 +274,7 @@ def reconstruct(ckpt: str, out: str, images: Optional[Sequence[str]] = None, vid
             "solid": {"valid": solid.valid, "status": solid.status, "reason": solid.reason,
                       "n_solids": solid.n_solids},
             "files": {"program_json": "program.json", "program_npy": "program.npy", "preview": "preview.png",
-                      **{f"{fmt}": Path(path).name for fmt, path in solid.files.items()}},
+                      **{fmt: Path(path).name for fmt, path in solid.files.items()}},
             "timings_s": timer.seconds,
         }
         summary["warnings"] = list(warnings.messages)
