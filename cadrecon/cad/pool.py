@@ -23,6 +23,7 @@ never starts OCCT's thread pool (serial meshing, serial booleans).
 
 from __future__ import annotations
 
+import faulthandler
 import multiprocessing
 import os
 import signal
@@ -78,6 +79,10 @@ def default_start_method() -> str:
 def _worker_main(conn: Connection) -> None:
     # Ctrl-C goes to the whole process group; the parent handles it and kills the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A crash is reported as the task's result ("worker killed by SIGSEGV"); a faulthandler
+    # inherited from the caller (pytest enables one) would add a traceback and a list of every
+    # loaded extension module to stderr for each crashed program of a batch.
+    faulthandler.disable()
     # Forked siblings hold copies of this pipe's other end, so a dead parent does not show as EOF:
     # an idle worker watches for being re-parented instead.
     parent = os.getppid()
