@@ -9,6 +9,10 @@
 #   docker-compose run --rm shards        # DeepCAD -> 36 posed 518 px views per model -> data/shards
 #   docker-compose run --rm train         # the paper's setting: configs/full.yaml, 4 GPUs, DDP
 #   docker-compose run --rm evaluate      # the best checkpoint on the test split -> runs/full/.../test_metrics.json
+#   docker-compose run --rm train sweep /opt/cadrecon/ablations/aggregator.yaml -o runs/sweeps --shards data/shards
+#                                         # one paper table's variants (offline servers: add --config F, F holding
+#                                         # model: {backbone_checkpoint: checkpoints/vggt/model.pt})
+#   docker-compose run --rm report        # the paper's tables from runs/sweeps -> runs/report (md, html, json)
 #   docker-compose run --rm reconstruct --ckpt runs/full/checkpoints/best.ckpt --images data/photos/bracket -o runs/bracket
 #
 # GPU reservations name the driver capabilities the containers need: compute and utility for CUDA,
@@ -60,6 +64,11 @@ services:
     command: ["test", "-c", "/opt/cadrecon/configs/full.yaml", "--data.root=data/shards",
               "--model.backbone_checkpoint=null", "--trainer.devices=1",
               "--ckpt_path=runs/full/checkpoints/best.ckpt"]
+    deploy: *one-gpu
+
+  report:  # its gallery runs a swept model on a few test samples: one GPU
+    <<: *cadrecon
+    command: ["report", "runs/sweeps", "-o", "runs/report", "--paper"]
     deploy: *one-gpu
 
   reconstruct:

@@ -19,7 +19,7 @@ from conftest import ROOT
 
 COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
-SERVICES = {"shards", "train", "evaluate", "reconstruct"}
+SERVICES = {"shards", "train", "evaluate", "report", "reconstruct"}
 NEEDED_CAPABILITIES = {"gpu", "compute", "utility", "graphics"}  # CUDA + EGL
 VOLUMES = ("data", "checkpoints", "runs")
 EGL_PACKAGES = ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri")
@@ -117,9 +117,38 @@ def test_tool_commands_parse(compose):
         build_parser().parse_args(argv[1:])
     assert exit_.value.code == 0
     # the example of the file's header is a valid call
-    example = next(line for line in COMPOSE.read_text().splitlines() if "run --rm reconstruct " in line)
-    options = build_parser().parse_args(shlex.split(example.split("run --rm reconstruct", 1)[1].split("#")[0]))
+    options = build_parser().parse_args(header_example("reconstruct"))
     assert options.ckpt == "runs/full/checkpoints/best.ckpt" and options.images and options.out
+
+
+def header_example(service: str) -> list[str]:
+    """The arguments of the header's ``docker-compose run --rm SERVICE ARGS...`` example (with ARGS)."""
+    marker = f"run --rm {service} "
+    calls = [shlex.split(line.split(marker, 1)[1].split("#")[0])
+             for line in COMPOSE.read_text().splitlines() if marker in line]
+    return next(args for args in calls if args)
+
+
+def test_sweep_and_report_commands_parse(compose, monkeypatch):
+    import cadrecon.eval.report_command as report_command
+    import cadrecon.sweep as sweep_command
+    from cadrecon.cli import LEAF_COMMANDS
+
+    calls = {}
+    monkeypatch.setattr(report_command, "report", lambda *args: calls.setdefault("report", args) and {})
+    monkeypatch.setattr(sweep_command, "sweep",
+                        lambda *args: calls.setdefault("sweep", args) and {"statuses": {}, "variants": {}})
+    argv = cadrecon_argv(compose["services"]["report"])
+    assert LEAF_COMMANDS[argv[0]][0] == "cadrecon.eval.report_command"
+    report_command.main(argv[1:])
+    dirs, out, paper = calls["report"][:3]
+    assert dirs == ["runs/sweeps"] and out == "runs/report" and paper
+    # the sweep the header runs in the train service writes what report reads
+    example = header_example("train")
+    assert example[0] == "sweep" and repo_path(example[1]).is_file()
+    sweep_command.main(example[1:])
+    ablation, sweep_out = calls["sweep"][:2]
+    assert sweep_out == dirs[0] and repo_path(ablation).parent == ROOT / "ablations"
 
 
 @pytest.mark.slow
