@@ -1446,7 +1446,7 @@ def _extrude(step: _Step, base: Frame, offset: np.ndarray) -> Extrude:
                    float(step.extent_two), sketch_pos, float(profile.bbox_size))
 
 
-def encode_design(steps: List[_Step], base: Frame) -> np.ndarray:
+def _encode_design(steps: List[_Step], base: Frame) -> np.ndarray:
     """Design -> (N, 17) vector through the representation's own json2vec path."""
     box = _world_box(steps, base, np.zeros(3))
     offset = _fit_offset(box, base) if base.exact else np.zeros(3)
@@ -1570,7 +1570,7 @@ def draw_program(rng: np.random.Generator, config: SynthConfig) -> Tuple[np.ndar
     another CadError from the representation) when the draw is not a valid program."""
     designer = _Designer(rng, config)
     steps = designer.draw()
-    vec = encode_design(steps, designer.base)
+    vec = _encode_design(steps, designer.base)
     check_program(vec)
     return vec, [step.feature for step in steps]
 
