@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import hashlib
 import json
 import logging
@@ -179,7 +180,11 @@ def _variants(value: Any, path: Path) -> Dict[str, Variant]:
 
 # --------------------------------------------------------------------------- configs
 class ConfigResolver:
-    """Resolves configs exactly as ``cadrecon fit -c ...`` would, without building anything."""
+    """Resolves configs exactly as ``cadrecon fit -c ...`` would, without building anything.
+
+    Building the parser and reading a base config take seconds; :func:`shared_resolver` keeps
+    one per process for scripts that sweep several files.
+    """
 
     def __init__(self) -> None:
         from cadrecon.data.datamodule import ShardDataModule
@@ -201,7 +206,7 @@ class ConfigResolver:
         self._bases: Dict[tuple, Dict[str, Any]] = {}
 
     def _base(self, config_files: Sequence[Path]) -> Dict[str, Any]:
-        key = tuple(str(p) for p in config_files)
+        key = tuple((str(p), Path(p).stat().st_mtime_ns) for p in config_files)  # an edited file is reread
         if key not in self._bases:
             args = [a for p in config_files for a in ("-c", str(p))]
             self._bases[key] = yaml.safe_load(self.parser.dump(self.parser.parse_args(args)))
@@ -217,6 +222,11 @@ class ConfigResolver:
             _set_path(config, key, copy.deepcopy(value))
         # parse_object checks every key and type, and fills what a class's defaults add
         return yaml.safe_load(self.parser.dump(self.parser.parse_object(copy.deepcopy(config)), skip_validation=True))
+
+
+@functools.lru_cache(maxsize=1)
+def shared_resolver() -> ConfigResolver:
+    return ConfigResolver()
 
 
 def _set_path(config: Dict[str, Any], dotted: str, value: Any) -> None:
@@ -308,7 +318,7 @@ def plan_sweep(ablation: Ablation, scale: str, out: Path, extra_configs: Sequenc
     for path in extra_configs:
         if not Path(path).is_file():
             raise AblationError(f"config not found: {path}")
-    resolver = resolver or ConfigResolver()
+    resolver = resolver or shared_resolver()
     out = Path(out).resolve()
     files = [ablation.bases[scale], *[Path(p).resolve() for p in extra_configs]]
     common = {"data.root": str(Path(shards).resolve())} if shards else {}
