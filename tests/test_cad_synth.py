@@ -189,6 +189,13 @@ def test_check_rejects_a_non_canonical_vector():
         check_program(vec)
 
 
+def test_check_rejects_a_curve_of_zero_length():
+    plate = rectangle_plate()
+    plate.insert(2, list(plate[1]))  # a second line to the same end point draws nothing
+    with pytest.raises(ProgramRejected, match="zero length"):
+        check_program(np.array(plate + EOS))
+
+
 def test_config_validates_ranges_names_and_presets():
     with pytest.raises(ValueError, match="n_extrusions"):
         SynthConfig(n_extrusions=(1, C.MAX_N_EXT + 1))

@@ -239,6 +239,13 @@ def _write_previews(programs: Sequence[Tuple[str, np.ndarray]], folder: Path, si
     return used
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError(f"{value} < 1")
+    return value
+
+
 def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int = 2, previews: int = 0) -> Report:
     """Synthetic programs -> ``OUT/<name>.npy`` (+ ``OUT/report.json``, ``OUT/synth.json``).
 
@@ -334,12 +341,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     parser = subparsers.add_parser("synth", help="synthetic programs -> OUT/<name>.npy (+ report, previews)",
                                    description=synth.__doc__)
-    parser.add_argument("-n", type=int, required=True, help="number of programs")
-    parser.add_argument("--seed", type=int, default=0, help="stream seed (default: %(default)s)")
+    from cadrecon.cad.synth import PRESETS  # numpy-only module: cheap at start-up
+
+    parser.add_argument("-n", type=_cli_type(_positive, "number of programs"), required=True, help="number of programs")
+    parser.add_argument("--seed", type=_cli_type(_non_negative, "seed"), default=0,
+                        help="stream seed (default: %(default)s)")
     parser.add_argument("-o", "--out", required=True, help="output folder")
-    parser.add_argument("--preset", default="default", help="generator preset: default, quickstart (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
-    parser.add_argument("--previews", type=int, nargs="?", const=16, default=0,
+    parser.add_argument("--preset", default="default", choices=sorted(PRESETS),
+                        help="generator preset (default: %(default)s)")
+    parser.add_argument("--workers", type=_cli_type(_positive, "workers"), default=2,
+                        help="worker processes (default: %(default)s)")
+    parser.add_argument("--previews", type=_cli_type(_non_negative, "previews"), nargs="?", const=16, default=0,
                         help="PNG renders of the first N programs (16 without N; default: none)")
     parser.set_defaults(run=synth)
 

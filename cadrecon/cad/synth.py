@@ -1490,7 +1490,8 @@ def _booleans() -> Dict[int, Callable]:
 def check_program(vec: np.ndarray) -> ProgramCheck:
     """Decode ``vec`` and require what a synthetic program promises, else ProgramRejected.
 
-    * decoding and re-encoding gives ``vec`` back (it is canonical);
+    * decoding and re-encoding gives ``vec`` back (it is canonical), and no curve has shrunk to
+      zero length on the quantized canvas (a row that draws nothing);
     * every extrusion builds with the kernel into one valid solid with closed wires and a valid
       profile face (``build_solid`` of that extrusion alone);
     * after every boolean the body is one solid; the first extrusion has a real volume and each
@@ -1510,6 +1511,11 @@ def check_program(vec: np.ndarray) -> ProgramCheck:
     sequence = CADSequence.from_vector(vec)
     if not np.array_equal(sequence.to_vector(), vec):
         raise ProgramRejected("not canonical: decoding and re-encoding changes the vector")
+    for k, extrude in enumerate(sequence.extrudes):
+        for curve in (c for loop in extrude.profile.loops for c in loop.curves):
+            if (isinstance(curve, Line) and np.array_equal(curve.start, curve.end)) or \
+                    (isinstance(curve, Arc) and curve.degenerate):
+                raise ProgramRejected(f"extrusion {k}: a {type(curve).__name__} of zero length after quantization")
     booleans = _booleans()
     volumes: List[float] = []
     body = None
