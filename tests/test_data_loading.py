@@ -127,10 +127,11 @@ def test_resize_views_keeps_pixel_centres() -> None:
     image = np.full((1, 56, 56, 3), 255, np.uint8)
     image[0, 20:24, 36:40] = 0  # a dark 4x4 block centred on pixel (37.5, 21.5)
     resized, K_small = resize_views(image, K, 28)
-    weight = 1.0 - resized[0, 0].numpy()  # (28, 28), dark = heavy
+    assert resized.dtype == torch.uint8 and resized.shape == (1, 3, 28, 28)
+    weight = 1.0 - resized[0, 0].numpy() / 255.0  # (28, 28), dark = heavy
     v, u = np.mgrid[0:28, 0:28]
     centroid = (float((u * weight).sum() / weight.sum()), float((v * weight).sum() / weight.sum()))
-    assert np.allclose(centroid, ((37.5 + 0.5) / 2 - 0.5, (21.5 + 0.5) / 2 - 0.5), atol=1e-3)
+    assert np.allclose(centroid, ((37.5 + 0.5) / 2 - 0.5, (21.5 + 0.5) / 2 - 0.5), atol=0.01)  # 8-bit rounding of the resized pixels
     np.testing.assert_allclose(K_small[0].numpy(), [[25.0, 0.0, 13.75], [0.0, 25.0, 13.75], [0.0, 0.0, 1.0]])
 
 
@@ -187,6 +188,40 @@ def test_lightning_resume_continues_with_the_next_batch(shards: Path, tmp_path: 
     trainer(enable_checkpointing=False).fit(resumed, datamodule=datamodule(shards),
                                             ckpt_path=str(next(tmp_path.glob("*.ckpt"))))
     assert interrupted.seen + resumed.seen == uninterrupted.seen
+
+
+def write_tar(path: Path, members: list[tuple[str, bytes]], tar_format: int) -> None:
+    with tarfile.open(path, "w", format=tar_format) as tar:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+
+
+@pytest.mark.parametrize("tar_format", [tarfile.USTAR_FORMAT, tarfile.GNU_FORMAT, tarfile.PAX_FORMAT])
+def test_tar_reading_handles_ustar_gnu_and_pax_archives(tmp_path: Path, tar_format: int) -> None:
+    from cadrecon.data.reading import iter_tar_samples
+
+    long_key = "k" * (90 if tar_format == tarfile.USTAR_FORMAT else 150)  # PAX/GNU long-name records
+    members = [("a.cad.npy", b"1"), ("a.meta.json", b"{}"), (f"{long_key}.cad.npy", b"x" * 1000),
+               ("b.000.png", bytes(513))]
+    write_tar(tmp_path / "s.tar", members, tar_format)
+    samples = list(iter_tar_samples(tmp_path / "s.tar", expected=3))
+    assert [s["__key__"] for s in samples] == ["a", long_key, "b"]
+    assert samples[0]["meta.json"] == b"{}" and samples[1]["cad.npy"] == b"x" * 1000
+    assert samples[2]["000.png"] == bytes(513)
+
+
+def test_damaged_tar_header_is_named(tmp_path: Path) -> None:
+    from cadrecon.data.reading import iter_tar_samples
+
+    shard = tmp_path / "train-000000.tar"
+    write_tar(shard, [("a.cad.npy", b"1" * 600), ("b.cad.npy", b"2")], tarfile.USTAR_FORMAT)
+    data = bytearray(shard.read_bytes())
+    data[1536 + 3] ^= 0xFF  # the second member's name (its header follows 512 + 1024 bytes): checksum mismatch
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ShardError, match=r"corrupt shard .*train-000000.tar: bad checksum"):
+        list(iter_tar_samples(shard))
 
 
 # ----------------------------------------------------------------------- damaged shards

@@ -2,18 +2,24 @@
 
 A *sample* (one CAD model) is what a shard stores (DESIGN.md §3). A *batch* is a dict of
 tensors; views are padded to the largest view count in the batch and ``view_mask`` marks the
-real ones:
+real ones (training batches draw one view count per batch, so they are never padded):
 
-    images      float32 (B, S, 3, H, W) RGB in [0, 1] (the backbone normalizes itself)
+    images      float32 (B, S, 3, H, W) RGB in [0, 1] (the backbone normalizes itself); padded
+                views are white, like the renders' background
     view_mask   bool    (B, S)
-    has_camera  bool    (B, S)   a view whose camera is known (False where padded/withheld)
-    intrinsics  float32 (B, S, 3, 3) pixels of the resized image
-    extrinsics  float32 (B, S, 3, 4) camera-from-world, normalized model frame
+    has_camera  bool    (B, S)   a view whose camera is given to the model (False where padded,
+                                 and everywhere in the no-camera ablation)
+    intrinsics  float32 (B, S, 3, 3) pixels of the resized image (OpenCV, integer pixel centres)
+    extrinsics  float32 (B, S, 3, 4) camera-from-world, normalized model frame; padded views
+                repeat the last real camera, so every pose stays finite
     view_index  int64   (B, S)   frame index in the trajectory, -1 where padded
     cad         int64   (B, MAX_TOTAL_LEN, 17) padded with EOS rows
     cad_length  int64   (B,)     rows up to and including the first EOS
     points      float32 (B, 8096, 3) GT surface samples (the evaluation reference)
     id          list[str]
+
+The GT cameras are always in the batch, also when ``has_camera`` is False, so that the camera
+decoder is supervised in the no-camera ablation too.
 """
 
 from __future__ import annotations
@@ -30,44 +36,58 @@ from cadrecon.cad.deepcad_io import pad_vector
 
 @dataclass
 class ModelSample:
-    """One decoded shard sample: every frame of the trajectory plus the program."""
+    """One decoded shard sample: the frames asked for, every camera, the program and GT points."""
 
     id: str
-    images: np.ndarray  # (V, H, W, 3) uint8
-    intrinsics: np.ndarray  # (V, 3, 3)
+    frames: List[int]  # trajectory indices of ``images``, ascending
+    images: np.ndarray  # (len(frames), H, W, 3) uint8
+    intrinsics: np.ndarray  # (V, 3, 3), every frame of the trajectory
     extrinsics: np.ndarray  # (V, 3, 4)
     cad: np.ndarray  # (N, 17) int, ending with EOS
     points: np.ndarray  # (8096, 3)
     meta: Dict[str, Any]
 
+    @property
+    def num_frames(self) -> int:
+        return len(self.intrinsics)
+
 
 def resize_views(images: np.ndarray, intrinsics: np.ndarray, size: int | Sequence[int]
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V,H,W,3) uint8 -> (V,3,h,w) float in [0,1], intrinsics rescaled to the new pixels.
+    """(V, H, W, 3) uint8 -> (V, 3, h, w) uint8 and the intrinsics rescaled to the new pixels.
 
-    Pixel centres stay consistent: with OpenCV's integer pixel centres, a point at pixel u maps
-    to (u + 0.5) * s - 0.5, so fx scales by s and cx by (cx + 0.5) * s - 0.5.
+    Resizing is antialiased bilinear, rounded back to 8 bits: images stay uint8 until the batch
+    is assembled, where they become floats in one pass. Pixel centres stay consistent: with
+    OpenCV's integer pixel centres, a point at pixel u maps to (u + 0.5) s - 0.5, so fx scales
+    by s and cx becomes (cx + 0.5) s - 0.5.
     """
     h, w = (size, size) if isinstance(size, int) else tuple(size)
-    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
+    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)  # (V, 3, H, W), a view
     src_h, src_w = x.shape[-2:]
     K = torch.from_numpy(np.asarray(intrinsics, dtype=np.float32)).clone()
     if (src_h, src_w) != (h, w):
-        x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+        x = F.interpolate(x.float(), size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+        x = x.round_().clamp_(0, 255).to(torch.uint8)
         sx, sy = w / src_w, h / src_h
         K[:, 0, 0] *= sx
         K[:, 1, 1] *= sy
         K[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
         K[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
-    return x.clamp_(0.0, 1.0), K
+    return x, K
 
 
 def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | Sequence[int],
                    use_cameras: bool = True) -> Dict[str, Any]:
-    """Keep ``views`` (frame indices, in the order given) and prepare them for the model."""
+    """Keep ``views`` (trajectory frame indices, in the order given; each must be decoded) and
+    prepare them for the model; images stay uint8 (V, 3, h, w) until :func:`collate_items`."""
     views = list(views)
-    images, K = resize_views(sample.images[views], sample.intrinsics[views], image_size)
-    cad = pad_vector(np.asarray(sample.cad, dtype=np.int64))  # (MAX_TOTAL_LEN, 17), EOS rows after the end
+    position = {frame: row for row, frame in enumerate(sample.frames)}
+    missing = [v for v in views if v not in position]
+    if missing:
+        raise ValueError(f"sample {sample.id}: frames {missing} were not decoded (have {sample.frames})")
+    rows = [position[v] for v in views]
+    decoded = sample.images if rows == list(range(len(sample.frames))) else sample.images[rows]  # no copy if all
+    images, K = resize_views(decoded, sample.intrinsics[views], image_size)
     return {
         "id": sample.id,
         "images": images,
@@ -75,32 +95,41 @@ def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | 
         "extrinsics": torch.from_numpy(np.asarray(sample.extrinsics[views], dtype=np.float32)),
         "has_camera": torch.full((len(views),), use_cameras, dtype=torch.bool),
         "view_index": torch.as_tensor(views, dtype=torch.int64),
-        "cad": torch.from_numpy(cad),
+        "cad": torch.from_numpy(pad_vector(np.asarray(sample.cad, dtype=np.int64))),  # EOS rows after the end
         "cad_length": torch.tensor(len(sample.cad), dtype=torch.int64),
         "points": torch.from_numpy(np.asarray(sample.points, dtype=np.float32)),
     }
 
 
 def collate_items(items: List[Dict[str, Any]]) -> Dict[str, Any]:
-    """Stack items, padding the view axis to the largest view count (``view_mask``)."""
+    """Stack items into a batch (see the module docstring), padding the view axis to the
+    largest view count; each tensor is written once into its preallocated batch tensor."""
     n_views = max(item["images"].shape[0] for item in items)
-    batch: Dict[str, Any] = {"id": [item["id"] for item in items]}
+    batch_size = len(items)
 
     def padded(key: str, fill: float | int | bool | None) -> torch.Tensor:
-        """Pad with ``fill``, or with copies of the last real view when ``fill`` is None
-        (cameras: keeps every padded pose finite, so no masked-out NaN leaks into a sum)."""
-        rows = []
-        for item in items:
+        """(B, n_views, ...) of ``key``, padded with ``fill``, or with copies of the last real
+        view when ``fill`` is None (cameras: keeps every padded pose finite, so no masked-out
+        NaN leaks into a sum)."""
+        first = items[0][key]
+        out = torch.empty((batch_size, n_views, *first.shape[1:]), dtype=first.dtype)
+        if fill is not None:
+            out.fill_(fill)
+        for row, item in enumerate(items):
             x = item[key]
-            pad = n_views - x.shape[0]
-            if pad:
-                filler = x[-1:].expand(pad, *x.shape[1:]) if fill is None else \
-                    x.new_full((pad, *x.shape[1:]), fill)
-                x = torch.cat([x, filler], dim=0)
-            rows.append(x)
-        return torch.stack(rows)
+            out[row, :len(x)] = x
+            if fill is None:
+                out[row, len(x):] = x[-1]
+        return out
 
-    batch["images"] = padded("images", 1.0)  # white, like the renders' background
+    batch: Dict[str, Any] = {"id": [item["id"] for item in items]}
+    pixels = padded("images", 255)  # (B, S, 3, H, W) uint8, padded white like the renders' background
+    # The float images are by far the largest tensor: written once, in a loader worker straight
+    # into shared memory (as torch's default_collate does), instead of being copied there later.
+    images = torch.empty(pixels.shape, dtype=torch.float32)
+    if torch.utils.data.get_worker_info() is not None:
+        images = images.share_memory_()
+    batch["images"] = images.copy_(pixels).mul_(1.0 / 255.0)
     batch["intrinsics"] = padded("intrinsics", None)
     batch["extrinsics"] = padded("extrinsics", None)
     batch["has_camera"] = padded("has_camera", False)

@@ -437,7 +437,7 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / RECORDS_DIR).mkdir(exist_ok=True)
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.process_time()
 
     refs, source_rejections = source.models()
     shards = plan_shards(refs, settings.shard_size)
@@ -492,7 +492,8 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
     manifest["run"] = {"elapsed_s": round(elapsed, 3), "models_processed": done,
                        "models_per_s": round(done / elapsed, 3) if elapsed > 0 else None,
                        "shards_kept": len(mine) - len(pending), "workers": workers,
-                       "worker_cpu_s_per_model": round(cpu_s / done, 4) if done else None}
+                       "worker_cpu_s_per_model": round(cpu_s / done, 4) if done else None,
+                       "parent_cpu_s": round(time.process_time() - started_cpu, 3)}
     if parts > 1:
         manifest["part"] = {"index": part, "count": parts}
         _write_json(out / _part_manifest_name(part), manifest)

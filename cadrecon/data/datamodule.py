@@ -246,17 +246,18 @@ class ShardDataModule(pl.LightningDataModule):
         position, self._resume_position = self._resume_position, {}
         return position
 
-    def _eval_loader(self, split: str) -> DataLoader:
+    def eval_dataloader(self, split: str) -> DataLoader:
+        """A loader of every sample of ``split`` once across ranks, views chosen by the policy."""
         return DataLoader(self.eval_stream(split), batch_size=None, num_workers=self.hparams.num_workers)
 
     def val_dataloader(self) -> DataLoader:
-        return self._eval_loader("validation")
+        return self.eval_dataloader("validation")
 
     def test_dataloader(self) -> DataLoader:
-        return self._eval_loader("test")
+        return self.eval_dataloader("test")
 
     def predict_dataloader(self) -> DataLoader:
-        return self._eval_loader("test")
+        return self.eval_dataloader("test")
 
     def skipped_shards(self) -> Dict[str, List[str]]:
         """Lenient mode: the damaged shards this rank's loaders skipped, per split."""

@@ -24,11 +24,14 @@ them here with ``tarfile`` keeps two things exact that a generic pipeline does n
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import logging
 import multiprocessing
 import os
+import struct
 import tarfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Sequence
@@ -153,6 +156,79 @@ class SkippedShards:
 
 
 # ---------------------------------------------------------------------------- one shard
+TAR_BLOCK = 512
+_END_OF_ARCHIVE = bytes(TAR_BLOCK)
+_REGULAR_FILE = (b"0", b"\0", b"7")
+_EXTENDED_HEADERS = (b"x", b"g", b"L", b"K")  # PAX and GNU long-name records
+
+
+class _NeedsTarfile(Exception):
+    """The shard uses a tar feature the fast reader leaves to ``tarfile``."""
+
+
+def _octal(field: bytes) -> int:
+    if field[:1] and field[0] & 0x80:  # base-256 number (GNU, for sizes of 8 GiB and more)
+        raise _NeedsTarfile
+    return int(field.strip(b" \0") or b"0", 8)
+
+
+def _fast_tar_members(shard: Path) -> Iterator[tuple[str, bytes]]:
+    """(name, data) of the regular files of a ustar archive, read block by block.
+
+    ``tarfile`` spends ~50 us of Python per member, and a sample has 3 + V members, about a
+    fifth of the loader's time; this reads the plain ustar headers the builder writes (checksum
+    verified) and raises _NeedsTarfile for anything else.
+    """
+    with open(shard, "rb") as stream:
+        while True:
+            header = stream.read(TAR_BLOCK)
+            if not header or header == _END_OF_ARCHIVE:
+                return  # a tar cut at a member boundary ends here too: the sample count catches it
+            if len(header) < TAR_BLOCK:
+                raise ShardError(f"truncated shard {shard}: a member header is cut short")
+            kind = header[156:157]
+            if kind in _EXTENDED_HEADERS:
+                raise _NeedsTarfile
+            try:
+                checksum = _octal(header[148:156])
+            except ValueError:
+                checksum = -1
+            if checksum != sum(header[:148]) + sum(header[156:]) + 8 * ord(" "):
+                raise ShardError(f"corrupt shard {shard}: bad checksum in the member header at byte "
+                                 f"{stream.tell() - TAR_BLOCK}")
+            size = _octal(header[124:136])
+            name = header[:100].split(b"\0", 1)[0]
+            if header[257:262] == b"ustar" and header[345:346] != b"\0":
+                name = header[345:500].split(b"\0", 1)[0] + b"/" + name
+            data = stream.read(size)
+            padding = stream.read(-size % TAR_BLOCK)
+            if len(data) < size or len(padding) < -size % TAR_BLOCK:
+                raise ShardError(f"truncated shard {shard}: member {name.decode(errors='replace')} is cut short")
+            if kind in _REGULAR_FILE:  # directories and links carry no sample data
+                yield name.decode("utf-8"), data
+
+
+def _tarfile_members(shard: Path) -> Iterator[tuple[str, bytes]]:
+    with tarfile.open(shard, "r") as tar:
+        for member in tar:
+            if member.isfile():
+                data = tar.extractfile(member).read()
+                if len(data) != member.size:
+                    raise ShardError(f"truncated shard {shard}: member {member.name} is cut short")
+                yield member.name, data
+
+
+def _tar_members(shard: Path) -> Iterator[tuple[str, bytes]]:
+    """Every regular file of the tar in order: the fast reader, or ``tarfile`` where needed."""
+    done = 0
+    try:
+        for member in _fast_tar_members(shard):
+            done += 1
+            yield member
+    except _NeedsTarfile:
+        yield from itertools.islice(_tarfile_members(shard), done, None)
+
+
 def iter_tar_samples(shard: Path, expected: Optional[int] = None) -> Iterator[Dict[str, Any]]:
     """Group the members of one tar into raw samples by key (WebDataset's convention:
     the key is the member name up to its first "."); raises ShardError naming the shard."""
@@ -160,25 +236,19 @@ def iter_tar_samples(shard: Path, expected: Optional[int] = None) -> Iterator[Di
     seen: set[str] = set()
     count = 0
     try:
-        with tarfile.open(shard, "r") as tar:
-            for member in tar:
-                if not member.isfile():
-                    continue
-                key, _, suffix = member.name.partition(".")
-                if current and current["__key__"] != key:
-                    count += 1
-                    yield current
-                    current = {}
-                if not current:
-                    if key in seen:
-                        raise ShardError(f"shard {shard}: members of sample {key!r} are not contiguous")
-                    seen.add(key)
-                    current = {"__key__": key, "__url__": str(shard)}
-                data = tar.extractfile(member).read()
-                if len(data) != member.size:
-                    raise ShardError(f"truncated shard {shard}: member {member.name} is cut short")
-                current[suffix.lower()] = data
-    except (tarfile.TarError, EOFError, OSError) as error:
+        for name, data in _tar_members(shard):
+            key, _, suffix = name.partition(".")
+            if current and current["__key__"] != key:
+                count += 1
+                yield current
+                current = {}
+            if not current:
+                if key in seen:
+                    raise ShardError(f"shard {shard}: members of sample {key!r} are not contiguous")
+                seen.add(key)
+                current = {"__key__": key, "__url__": str(shard)}
+            current[suffix.lower()] = data
+    except (tarfile.TarError, EOFError, OSError, UnicodeDecodeError, ValueError) as error:
         raise ShardError(f"corrupt or truncated shard {shard}: {error}") from error
     if current:
         count += 1
@@ -196,21 +266,63 @@ def frame_count(raw: Dict[str, Any]) -> int:
     return len(frames)
 
 
-def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -> ModelSample:
-    """Decode one raw sample. Only the ``frames`` asked for are PNG-decoded (all by default);
-    the images of the others stay white. Raises ShardError naming the shard and sample."""
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _inflate_unfiltered_png(data: bytes) -> Optional[np.ndarray]:
+    """The pixels of a PNG as the builder writes them (8-bit RGB, not interlaced, every row
+    unfiltered), inflated directly: a quarter of Pillow's time. None for any other PNG.
+
+    Damage does not slip through: zlib checks the inflated bytes (Adler-32), a damaged header
+    changes the expected size, and a damaged filter byte is not 0; each sends the frame to
+    Pillow, which then reports the damage.
+    """
+    if data[:8] != PNG_SIGNATURE or data[12:16] != b"IHDR":
+        return None
+    width, height, depth, color, _, _, interlace = struct.unpack(">IIBBBBB", data[16:29])
+    if (depth, color, interlace) != (8, 2, 0):
+        return None
+    chunks, position = [], 33  # after the signature and the 25-byte IHDR chunk
+    while position + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[position:position + 8])
+        if kind == b"IEND":
+            break
+        if kind == b"IDAT":
+            chunks.append(data[position + 8:position + 8 + length])
+        position += 12 + length
+    try:
+        rows = np.frombuffer(zlib.decompress(b"".join(chunks)), dtype=np.uint8)
+    except zlib.error:
+        return None
+    if rows.size != height * (1 + 3 * width):
+        return None
+    rows = rows.reshape(height, 1 + 3 * width)
+    if rows[:, 0].any():  # a row with a filter: leave it to Pillow
+        return None
+    return rows[:, 1:].reshape(height, width, 3)
+
+
+def _decode_png(data: bytes) -> np.ndarray:
+    """(H, W, 3) uint8 of one frame."""
+    pixels = _inflate_unfiltered_png(data)
+    if pixels is not None:
+        return pixels
     from PIL import Image
 
+    image = Image.open(io.BytesIO(data))
+    return np.asarray(image if image.mode == "RGB" else image.convert("RGB"))
+
+
+def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -> ModelSample:
+    """Decode one raw sample, PNG-decoding only the ``frames`` asked for (all by default).
+    Raises ShardError naming the shard and sample."""
     where = f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}"
     try:
         n_frames = frame_count(raw)
-        wanted = range(n_frames) if frames is None else frames
-        images = None
-        for i in wanted:
-            image = np.asarray(Image.open(io.BytesIO(raw[f"{i:03d}.png"])).convert("RGB"))
-            if images is None:
-                images = np.full((n_frames, *image.shape), 255, dtype=np.uint8)
-            images[i] = image
+        frames = list(range(n_frames)) if frames is None else sorted(frames)
+        if frames and not 0 <= frames[0] <= frames[-1] < n_frames:
+            raise ShardError(f"sample {where}: frames {frames} asked of {n_frames}")
+        images = np.stack([_decode_png(raw[f"{i:03d}.png"]) for i in frames])  # (len(frames), H, W, 3)
         arrays = {name: np.load(io.BytesIO(raw[name]), allow_pickle=False) for name in ARRAY_MEMBERS}
         meta = json.loads(raw["meta.json"])
     except ShardError:
@@ -222,7 +334,7 @@ def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -
     if arrays["intrinsics.npy"].shape != (n_frames, 3, 3) or arrays["extrinsics.npy"].shape != (n_frames, 3, 4):
         raise ShardError(f"sample {where}: cameras {arrays['intrinsics.npy'].shape}, "
                          f"{arrays['extrinsics.npy'].shape} for {n_frames} frames")
-    return ModelSample(id=meta.get("id", raw["__key__"]), images=images,
+    return ModelSample(id=meta.get("id", raw["__key__"]), frames=frames, images=images,
                        intrinsics=arrays["intrinsics.npy"], extrinsics=arrays["extrinsics.npy"],
                        cad=arrays["cad.npy"].astype(np.int64), points=arrays["points.npy"], meta=meta)
 

@@ -1,0 +1,247 @@
+"""Benchmark-data throughput: the shard builder (models/s) and the training loader (samples/s).
+
+    python benchmarks/bench_data.py [--models 60] [--scale-models 500] [--workers 2] \
+        [--workdir /tmp/cadrecon-bench-data] [--output benchmarks/results/data.md]
+
+1. Stages of one model, in this process (CPU ms per model): synthetic program, solid, render
+   mesh, 36 renders at 224^2, PNG encoding, GT points.
+2. Whole build, ``cadrecon data build`` as a user runs it: 36 views at 224^2, ``--workers``
+   workers, synthetic (default preset) and the DeepCAD fixtures. Reported as wall-clock models/s
+   and as the rate an idle machine gives, from CPU time: cores / (worker CPU per model + the
+   parent's CPU per model). On a shared, overloaded machine the wall rate mostly measures the
+   other jobs.
+3. Loader: training batches of 8 views per sample (batch 8, 224^2) from the shards of 2., with
+   0 and 2 loader workers, samples/s wall and per CPU-second; evaluation with 8 views chosen by
+   ``uniform`` and ``gad`` (every one of the 36 frames decoded for the policy).
+4. Scale: a build of ``--scale-models`` synthetic models (time, size on disk), extrapolated to
+   the paper's 208,853 models.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
+PAPER_MODELS = 208_853
+VIEWS, SIZE = 36, 224
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown CPU"
+
+
+def children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def stage_costs(n: int) -> Dict[str, float]:
+    """CPU ms per model of each stage of the builder's per-model job, in this process."""
+    from cadrecon.cad.kernel import build_solid
+    from cadrecon.cad.mesh import PROTOCOL_TESSELLATION, sample_surface, tessellate
+    from cadrecon.data.build import encode_png, process_renderer, render_tessellation
+    from cadrecon.data.sources import SynthSource
+    from cadrecon.render import HandheldOrbit
+
+    source = SynthSource(n, seed=1)
+    refs, _ = source.models()
+    renderer = process_renderer("egl")
+    totals: Dict[str, float] = {}
+
+    def lap(stage: str, started: float) -> float:
+        now = time.process_time()
+        totals[stage] = totals.get(stage, 0.0) + now - started
+        return now
+
+    for ref in refs:
+        t = time.process_time()
+        model = source.load(ref)
+        t = lap("synthetic program (generator + its checks)", t)
+        built = build_solid(model.geometry)
+        t = lap("solid (kernel)", t)
+        mesh = tessellate(built.shape, render_tessellation(SIZE))
+        t = lap("render mesh", t)
+        trajectory = HandheldOrbit(num_views=VIEWS).sample(1, (SIZE, SIZE), points=mesh.vertices)
+        rendered = renderer.render(mesh, trajectory.intrinsics(), trajectory.extrinsics(), (SIZE, SIZE))
+        t = lap(f"trajectory + {VIEWS} renders", t)
+        for image in rendered.rgb:
+            encode_png(image)
+        t = lap(f"{VIEWS} PNG frames", t)
+        sample_surface(built.shape, 8096, 0, PROTOCOL_TESSELLATION)
+        lap("8096 GT points", t)
+    return {stage: 1000.0 * seconds / n for stage, seconds in totals.items()}
+
+
+def run_build(arguments: List[str], out: Path) -> Dict[str, Any]:
+    """One ``cadrecon data build`` in a fresh process; its manifest plus wall time and size."""
+    shutil.rmtree(out, ignore_errors=True)
+    command = [sys.executable, "-m", "cadrecon.cli", "data", "build", *arguments, "-o", str(out), "--no-progress"]
+    started = time.perf_counter()
+    subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - started
+    manifest = json.loads((out / "manifest.json").read_text())
+    size = sum(p.stat().st_size for p in out.glob("*.tar"))
+    run = manifest["run"]
+    processed = run["models_processed"]
+    return {"command": "cadrecon data build " + " ".join(arguments), "wall_s": wall, "manifest": manifest,
+            "models": processed, "written": manifest["models"]["written"], "bytes": size,
+            "models_per_s_wall": processed / wall, "worker_cpu_per_model": run["worker_cpu_s_per_model"],
+            "parent_cpu_per_model": run["parent_cpu_s"] / processed}
+
+
+def idle_rate(result: Dict[str, Any], cores: int, workers: int) -> float:
+    per_model = result["worker_cpu_per_model"] + result["parent_cpu_per_model"]
+    return min(cores / per_model, workers / result["worker_cpu_per_model"])
+
+
+def loader_rates(root: Path, workers: int, batches: int) -> Dict[str, float]:
+    import torch
+    from torch.utils.data import DataLoader
+
+    from cadrecon.data.datamodule import ShardDataModule
+
+    dm = ShardDataModule(str(root), batch_size=8, num_workers=workers, image_size=SIZE, train_views=(8, 8),
+                         eval_views=8, shuffle_buffer=16)
+    stream = dm.train_stream()
+    stream.batches_per_rank = batches
+    loader = DataLoader(stream, batch_size=None, num_workers=workers)
+    started, cpu, child = time.perf_counter(), time.process_time(), children_cpu_s()
+    samples = sum(batch["images"].shape[0] for batch in loader)
+    wall = time.perf_counter() - started
+    used = (time.process_time() - cpu) + (children_cpu_s() - child)
+    return {"samples": samples, "per_s_wall": samples / wall, "per_cpu_s": samples / used}
+
+
+def eval_rates(root: Path, policy: str) -> Dict[str, float]:
+    from cadrecon.data.datamodule import ShardDataModule
+
+    dm = ShardDataModule(str(root), batch_size=8, num_workers=0, image_size=SIZE, eval_views=8, selection=policy)
+    started, cpu = time.perf_counter(), time.process_time()
+    samples = 0
+    for split in ("train", "validation", "test"):
+        samples += sum(len(batch["id"]) for batch in dm.eval_dataloader(split))
+    wall = time.perf_counter() - started
+    return {"samples": samples, "per_s_wall": samples / wall, "per_cpu_s": samples / (time.process_time() - cpu)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--models", type=int, default=60, help="synthetic models of the whole-build measurement")
+    parser.add_argument("--scale-models", type=int, default=500, help="synthetic models of the scale build (0: skip)")
+    parser.add_argument("--stage-models", type=int, default=12, help="models of the per-stage measurement")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--loader-batches", type=int, default=40, help="training batches (of 8) per loader run")
+    parser.add_argument("--workdir", default="/tmp/cadrecon-bench-data")
+    parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "data.md"))
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    work = Path(args.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    cores = os.cpu_count() or 1
+    load_before = os.getloadavg()[0]
+    build_args = ["--views", str(VIEWS), "--size", str(SIZE), "--workers", str(args.workers), "--shard-size", "64"]
+
+    stages = stage_costs(args.stage_models)
+    print("stages (CPU ms/model):", {k: round(v, 1) for k, v in stages.items()}, flush=True)
+    synth = run_build(["--source", "synth", "-n", str(args.models), "--seed", "1", *build_args], work / "synth")
+    print("synth build:", {k: v for k, v in synth.items() if k != "manifest"}, flush=True)
+    deepcad = run_build(["--source", "deepcad", "--root", str(CAD_JSON), *build_args], work / "deepcad")
+    print("deepcad build:", {k: v for k, v in deepcad.items() if k != "manifest"}, flush=True)
+    loaders = {w: loader_rates(work / "synth", w, args.loader_batches) for w in (0, 2)}
+    print("loader:", loaders, flush=True)
+    evals = {policy: eval_rates(work / "synth", policy) for policy in ("uniform", "gad")}
+    print("eval:", evals, flush=True)
+    scale = None
+    if args.scale_models:
+        scale = run_build(["--source", "synth", "-n", str(args.scale_models), "--seed", "2", *build_args],
+                          work / "scale")
+        print("scale build:", {k: v for k, v in scale.items() if k != "manifest"}, flush=True)
+    load_after = os.getloadavg()[0]
+
+    lines = [
+        "# Benchmark data: shard builder and loader",
+        "",
+        f"- date: {datetime.date.today().isoformat()}",
+        f"- machine: {cpu_model()}, {cores} cores, load average before the run {load_before:.1f}, after "
+        f"{load_after:.1f} (shared machine: other engineers' jobs ran throughout)",
+        f"- software: Python {platform.python_version()}, torch {torch.__version__}",
+        f"- command: `python benchmarks/bench_data.py --models {args.models} --scale-models {args.scale_models} "
+        f"--workers {args.workers}`",
+        "",
+        "Wall-clock rates on this shared machine mostly measure the other jobs. The *idle estimate* is",
+        "what the measured CPU time allows on two free cores: cores / (worker CPU + parent CPU per model),",
+        "capped at workers / worker CPU. Worker CPU time includes llvmpipe's render threads.",
+        "",
+        f"## Per-model stages (CPU ms, {args.stage_models} synthetic models, default preset, {VIEWS} views at {SIZE}^2)",
+        "",
+        "| stage | CPU ms per model |",
+        "|---|---|",
+        *[f"| {stage} | {ms:.1f} |" for stage, ms in stages.items()],
+        f"| **total** | **{sum(stages.values()):.1f}** |",
+        "",
+        f"## Whole build ({VIEWS} views at {SIZE}^2, {args.workers} workers, target >= 4 models/s)",
+        "",
+        "| source | models | written | wall s | models/s wall | worker CPU s/model | parent CPU s/model | models/s idle estimate |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, result in (("synth (default preset)", synth), ("DeepCAD fixtures", deepcad)):
+        lines.append(f"| {name} | {result['models']} | {result['written']} | {result['wall_s']:.1f} | "
+                     f"{result['models_per_s_wall']:.2f} | {result['worker_cpu_per_model']:.3f} | "
+                     f"{result['parent_cpu_per_model']:.3f} | {idle_rate(result, cores, args.workers):.2f} |")
+    lines += [
+        "",
+        f"Commands: `{synth['command']}`, `{deepcad['command']}`.",
+        "",
+        "## Loader (target >= 200 samples/s)",
+        "",
+        "| stream | loader workers | samples | samples/s wall | samples per CPU-second |",
+        "|---|---|---|---|---|",
+    ]
+    for workers, rates in loaders.items():
+        lines.append(f"| training, 8 views of 36 per sample, batch 8, {SIZE}^2 | {workers} | {rates['samples']} | "
+                     f"{rates['per_s_wall']:.0f} | {rates['per_cpu_s']:.0f} |")
+    for policy, rates in evals.items():
+        lines.append(f"| evaluation, 8 views chosen by `{policy}` (all 36 frames decoded) | 0 | {rates['samples']} | "
+                     f"{rates['per_s_wall']:.0f} | {rates['per_cpu_s']:.0f} |")
+    if scale is not None:
+        per_model = scale["bytes"] / scale["written"]
+        idle = idle_rate(scale, cores, args.workers)
+        lines += [
+            "",
+            f"## Scale: {scale['models']} synthetic models, extrapolated to {PAPER_MODELS:,}",
+            "",
+            f"- wall time {scale['wall_s']:.0f} s ({scale['models_per_s_wall']:.2f} models/s on the shared machine), "
+            f"idle estimate {idle:.2f} models/s",
+            f"- size on disk {scale['bytes'] / 2**20:.1f} MiB in {len(scale['manifest']['shards'])} shards, "
+            f"{per_model / 1024:.0f} KiB per model ({VIEWS} PNG frames, cameras, 8096 points, program, meta)",
+            f"- {PAPER_MODELS:,} models: {per_model * PAPER_MODELS / 2**30:.1f} GiB; "
+            f"{PAPER_MODELS / idle / 3600:.1f} h on one idle 2-core machine at the idle estimate "
+            f"({PAPER_MODELS / scale['models_per_s_wall'] / 3600:.0f} h at this run's wall rate); "
+            f"`--parts P` divides the time by the P machines",
+            f"- command: `{scale['command']}`",
+        ]
+    Path(args.output).write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
