@@ -32,8 +32,6 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
 PAPER_MODELS = 208_853
@@ -112,7 +110,6 @@ def idle_rate(result: Dict[str, Any], cores: int, workers: int) -> float:
 
 
 def loader_rates(root: Path, workers: int, batches: int) -> Dict[str, float]:
-    import torch
     from torch.utils.data import DataLoader
 
     from cadrecon.data.datamodule import ShardDataModule

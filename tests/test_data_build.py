@@ -322,3 +322,19 @@ def test_split_file_decides_membership_and_splits(tmp_path: Path) -> None:
                                                ("0000/00000070", "test")]
     assert not rejections
     assert source.describe()["not_found"] == 1 and source.describe()["unlisted"] == 21
+
+
+def test_deepcad_source_reads_cad_vec_h5_and_prefers_json(tmp_path: Path) -> None:
+    from cadrecon.cad.deepcad_io import write_cad_vec
+
+    vector = np.load(REFERENCE / "vec" / "00000007.npy")
+    write_cad_vec(tmp_path / "0000" / "00000007.h5", vector)
+    write_cad_vec(tmp_path / "0000" / "00000061.h5", np.load(REFERENCE / "vec" / "00000061.npy"))
+    shutil.copy(CAD_JSON / "0000" / "00000061.json", tmp_path / "0000")
+    source = DeepCADSource(str(tmp_path))
+    refs, rejections = source.models()
+    assert [(r.id, r.ref) for r in refs] == [("0000/00000007", "0000/00000007.h5"),
+                                             ("0000/00000061", "0000/00000061.json")]
+    from_h5, from_json = source.load(refs[0]), source.load(refs[1])
+    np.testing.assert_array_equal(from_h5.vector, vector)
+    assert from_h5.gt_solid == "quantized" and from_json.gt_solid == "unquantized"

@@ -21,7 +21,7 @@ import torch
 from cadrecon.cad.constants import EOS_IDX, MAX_TOTAL_LEN, N_POINTS_GT
 from cadrecon.data.batch import resize_views
 from cadrecon.data.build import BuildSettings, build_shards
-from cadrecon.data.datamodule import ShardDataModule, TrainStream
+from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.data.reading import ShardError
 from cadrecon.data.sources import DeepCADSource
 
@@ -131,7 +131,8 @@ def test_resize_views_keeps_pixel_centres() -> None:
     weight = 1.0 - resized[0, 0].numpy() / 255.0  # (28, 28), dark = heavy
     v, u = np.mgrid[0:28, 0:28]
     centroid = (float((u * weight).sum() / weight.sum()), float((v * weight).sum() / weight.sum()))
-    assert np.allclose(centroid, ((37.5 + 0.5) / 2 - 0.5, (21.5 + 0.5) / 2 - 0.5), atol=0.01)  # 8-bit rounding of the resized pixels
+    # within the 8-bit rounding of the resized pixels
+    assert np.allclose(centroid, ((37.5 + 0.5) / 2 - 0.5, (21.5 + 0.5) / 2 - 0.5), atol=0.01)
     np.testing.assert_allclose(K_small[0].numpy(), [[25.0, 0.0, 13.75], [0.0, 25.0, 13.75], [0.0, 0.0, 1.0]])
 
 

@@ -2,11 +2,12 @@
 
 Per model, in a worker process (:class:`SampleJob`): the program (vector; models beyond
 DeepCAD's limits are rejected), its solid (one or more BRepCheck-valid solids from closed
-wires, as DeepCAD's data has multi-body models), the fine mesh, a hand-held orbit of ``views``
-frames seeded by the build seed and the id, the renders, and ``N_POINTS_GT`` surface samples of
-the source's solid on the evaluation protocol's tessellation (DeepCAD's ``json2pc``), seeded the
-same way. A model that fails (kernel error, timeout, crash, render failure) is recorded with its
-reason and skipped; the build goes on.
+wires, as DeepCAD's data has multi-body models), a render mesh fine enough for the image size
+(:func:`render_tessellation`), a hand-held orbit of ``views`` frames seeded by the build seed and
+the id, the renders (each worker owns its renderer and GL context), and ``N_POINTS_GT`` surface
+samples of the source's solid on the evaluation protocol's tessellation (DeepCAD's ``json2pc``),
+seeded the same way. A model that fails (kernel error, timeout, crash, render failure) is
+recorded with its reason and skipped; the build goes on.
 
 Shards and resuming. The plan is a pure function of the source's model list and the shard
 size: per split, models sorted by id, model i in shard ``{split}-{i // shard_size:06d}.tar``.
@@ -21,6 +22,19 @@ Parts. ``parts=P, part=I`` builds shards I, I+P, I+2P, ... of the global shard o
 validation, test; by index) and writes ``manifest.part-I.json`` instead of ``manifest.json``;
 :func:`merge_manifests` joins the parts' manifests (and, from several folders, their shards) so
 a SLURM array or a Ray job runs the unchanged command once per part.
+
+``manifest.json`` (beside the shards; :func:`summarize`)::
+
+    format      "cadrecon-shards/1"
+    build       {"settings": BuildSettings, "source": the source's parameters, "parts": P}
+    counts      {split: samples written}            what the DataModule reads
+    models      {"in", "written", "rejected", "failed"}, with in = written + rejected + failed
+    splits      {split: {"in", "written", "rejected", "failed", "shards"}}
+    plan        {split: shards planned}
+    shards      {name: {"split", "samples", "bytes", "sha256"}}   (a reader checks the counts)
+    renderers   {renderer: samples}                  egl, or raycast where EGL fell back
+    rejected, failed   [{"id", "split", "stage", "reason"}]   every model that is not written
+    run         this run's timing (build) | merged_from (merge)
 """
 
 from __future__ import annotations
@@ -43,7 +57,7 @@ from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Optional, Sequence,
 
 import numpy as np
 
-from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT
+from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT, ROW_WIDTH
 from cadrecon.data.sources import SPLITS, ModelRef, ModelSource, shard_key
 
 if TYPE_CHECKING:
@@ -229,9 +243,9 @@ class SampleJob:
         settings = self.settings
         model = self.source.load(ref)
         vector = np.asarray(model.vector)
-        if vector.ndim != 2 or vector.shape[1] != 17 or len(vector) < 2 or vector[-1, 0] != EOS_IDX:
+        if vector.ndim != 2 or vector.shape[1] != ROW_WIDTH or len(vector) < 2 or vector[-1, 0] != EOS_IDX:
             return ModelOutcome(ref.id, REJECTED, "program",
-                                f"program must be (N, 17) ending with one EOS row, got shape {vector.shape}")
+                                f"program must be (N, {ROW_WIDTH}) ending with one EOS row, got shape {vector.shape}")
         if np.any(vector[:-1, 0] == EOS_IDX):
             return ModelOutcome(ref.id, REJECTED, "program", "EOS row before the end of the program")
 

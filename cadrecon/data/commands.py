@@ -76,7 +76,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--split-fractions", dest="split_fractions", type=float, nargs=3, default=None,
                         metavar=("TRAIN", "VAL", "TEST"),
                         help="train/validation/test shares of the hash split (default: 0.9 0.05 0.05)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of programs, trajectories, points (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of programs, trajectories, points (default: %(default)s)")
     parser.add_argument("--views", type=int, default=36, help="frames per model (default: %(default)s)")
     parser.add_argument("--size", type=int, default=224, help="image side in pixels (default: %(default)s)")
     parser.add_argument("--renderer", default="egl", choices=RENDERERS.names(),

@@ -113,6 +113,10 @@ class EpochLoader(DataLoader):
 
     def __init__(self, dataset: TrainStream, first_epoch: int = 0,
                  resume_position: Callable[[], Dict[str, int]] = dict, **kwargs: Any) -> None:
+        # Its own generator: creating an iterator draws a base seed, which from the global RNG
+        # would shift every dropout mask after a resume (the loader is iterated at a different
+        # point of the RNG stream than in the uninterrupted run).
+        kwargs.setdefault("generator", torch.Generator().manual_seed(dataset.seed))
         super().__init__(dataset, batch_size=None, **kwargs)
         self._next_epoch: Optional[int] = None
         self._first_epoch, self._resume_position = first_epoch, resume_position

@@ -163,19 +163,16 @@ class DeepCADSource:
         from cadrecon.cad.deepcad_io import deepcad_id, read_split
 
         by_id: Dict[str, Path] = {}
-        rejections: List[SourceRejection] = []
-        # json first, so an id's json wins over its h5
-        for suffix in DEEPCAD_SUFFIXES:
+        duplicates: List[Tuple[str, Path]] = []
+        for suffix in DEEPCAD_SUFFIXES:  # json first, so an id's json wins over its h5
             for path in sorted(self.root.rglob(f"*{suffix}")):
                 if not path.is_file():
                     continue
                 model_id = deepcad_id(path)
-                if model_id in by_id:
-                    if by_id[model_id].suffix == path.suffix:
-                        rejections.append(SourceRejection(model_id, None,
-                                                          f"duplicate id: {path} and {by_id[model_id]}"))
-                    continue
-                by_id[model_id] = path
+                if model_id not in by_id:
+                    by_id[model_id] = path
+                elif by_id[model_id].suffix == path.suffix:
+                    duplicates.append((model_id, path))
 
         if self.split_file is not None:
             listed = {model_id: split for split, ids in read_split(self.split_file).items() for model_id in ids}
@@ -185,15 +182,15 @@ class DeepCADSource:
         else:
             splits = {i: hash_split(i, self.split_fractions) for i in by_id}
 
+        rejections = [SourceRejection(i, splits[i], f"duplicate id: {path} and {by_id[i]}")
+                      for i, path in duplicates if i in splits]
         refs = []
         for model_id in sorted(splits):
             problem = check_model_id(model_id)
             if problem:
                 rejections.append(SourceRejection(model_id, splits[model_id], problem))
-                continue
-            refs.append(ModelRef(model_id, splits[model_id], str(by_id[model_id].relative_to(self.root))))
-        rejections = [r if r.split is not None or r.id not in splits else
-                      SourceRejection(r.id, splits[r.id], r.reason) for r in rejections]
+            else:
+                refs.append(ModelRef(model_id, splits[model_id], str(by_id[model_id].relative_to(self.root))))
         return refs, rejections
 
     def load(self, ref: ModelRef) -> SourceModel:
