@@ -54,7 +54,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import yaml
 
 from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json, variant_dirs, write_json
-from cadrecon.eval.tables import TableSpec
+from cadrecon.eval.tables import TableSpec, TableSpecError
 
 log = logging.getLogger("cadrecon.sweep")
 
@@ -669,19 +669,21 @@ def sweep(ablation: str, out: str, scale: str = "paper", only: Optional[Sequence
     _progress(f"resolving {len(loaded.variants)} variants of {loaded.path} at scale {scale}")
     plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only)
     plan.out.mkdir(parents=True, exist_ok=True)
+    # this sweep again, as a command (what cluster tasks run, and what collects printed runs)
+    args = [str(loaded.path.resolve()), "-o", str(plan.out), "--scale", scale]
+    args += ["--shards", str(Path(shards).resolve())] if shards else []
+    args += [a for c in config for a in ("--config", str(Path(c).resolve()))]
     if launcher == "print":
         lines = print_commands(plan)
         print("\n".join(lines))
-        print(f"# then collect the metrics (runs nothing that finished): "
-              f"{shlex.join(['cadrecon', 'sweep', ablation, '-o', str(plan.out), '--scale', scale])}")
+        collect = ["cadrecon", "sweep", *args, *(["--only", *only] if only else [])]
+        print(f"# then collect the metrics (runs nothing that finished): {shlex.join(collect)}")
     elif launcher == "slurm":
-        args = [ablation, "-o", str(plan.out), "--scale", scale]
-        args += ["--shards", str(Path(shards).resolve())] if shards else []
-        args += [a for c in config for a in ("--config", str(Path(c).resolve()))]
         script = write_slurm(plan, args)
         print(f"bash {plan.out / 'submit.sh'}   # submits {script}")
     summary = rebuild_summary(plan.out, loaded, scale) if launcher != "local" else None
     if launcher == "local":
+        rebuild_summary(plan.out, loaded, scale)  # a report of DIR has this table while the sweep runs
         statuses = LocalRunner(plan).run()
         summary = rebuild_summary(plan.out, loaded, scale)
         summary["statuses"] = statuses
@@ -694,7 +696,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("ablation", help="ablation file (ablations/*.yaml)")
     parser.add_argument("-o", "--out", required=True, help="sweep folder (one folder per variant)")
     parser.add_argument("--scale", default="paper", help="which base config of the file (paper, quickstart)")
-    parser.add_argument("--only", nargs="+", metavar="NAME", help="these variants (and what they need)")
+    parser.add_argument("--only", nargs="+", metavar="NAME",
+                        help="these variants (and the variants that train the checkpoints they test)")
     parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
                         help="local: run here, one after another; print: print the commands; "
                              "slurm: write a job array (default: local)")
@@ -706,7 +709,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     try:
         summary = sweep(options.ablation, options.out, options.scale, options.only, options.launcher,
                         options.shards, options.config)
-    except AblationError as error:
+    except (AblationError, TableSpecError) as error:
         parser.error(str(error))
     if options.launcher == "local":
         statuses = summary["statuses"]
