@@ -122,7 +122,7 @@ class SynthConfig:
         circle=0.5, rectangle=0.18, rounded_rectangle=0.1, slot=0.1, polygon=0.08, chamfered_rectangle=0.04))
     fillet_prob: float = 0.25
     booleans: Dict[str, float] = field(default_factory=_weights(join=0.42, cut=0.4, intersect=0.08, new_body=0.1))
-    extents: Dict[str, float] = field(default_factory=_weights(one_side=0.66, symmetric=0.2, two_sides=0.14))
+    extents: Dict[str, float] = field(default_factory=_weights(one_side=0.8, symmetric=0.13, two_sides=0.07))
     planes: Dict[str, float] = field(default_factory=_weights(
         top=0.38, front=0.18, right=0.12, left=0.07, back=0.05, bottom=0.05, rotated=0.15))
     aspect: Tuple[float, float] = (0.3, 1.0)
@@ -530,7 +530,7 @@ PRESETS: Dict[str, SynthConfig] = {
         feature_shapes=_weights(circle=0.6, rectangle=0.25, slot=0.15)(),
         fillet_prob=0.15,
         booleans=_weights(join=0.45, cut=0.45, intersect=0.05, new_body=0.05)(),
-        extents=_weights(one_side=0.75, symmetric=0.15, two_sides=0.1)(),
+        extents=_weights(one_side=0.85, symmetric=0.1, two_sides=0.05)(),
         planes=_weights(top=0.5, front=0.2, right=0.15, left=0.05, rotated=0.1)(),
         thickness=(0.1, 1.0), snap=8),
 }
@@ -1651,7 +1651,8 @@ def synthesize_many(n: int, seed: int = 0, config: Optional[SynthConfig] = None,
     With ``workers > 1`` draws run in a :class:`cadrecon.cad.pool.WorkerPool`, a batch of indices
     at a time, one draw per task; a draw that hangs past ``timeout_s`` or crashes its worker
     counts as rejected, so OpenCASCADE failures cost one draw. Results do not depend on
-    ``workers``.
+    ``workers`` (only a draw that crashes or hangs OpenCASCADE, which one process does not
+    survive, would make a difference).
     """
     config = config or SynthConfig()
     if n < 0 or start < 0 or seed < 0:
