@@ -110,8 +110,8 @@ class CadReconModule(pl.LightningModule):
 
             report = load_backbone_weights(self.backbone, backbone_checkpoint)
             log.info("backbone weights from %s: %s", backbone_checkpoint, report)
-        apply_finetuning(self.backbone, finetune, rank=lora_rank, alpha=lora_alpha,
-                         dropout=lora_dropout, target_modules=lora_targets)
+        targets = {} if lora_targets is None else {"target_modules": lora_targets}
+        apply_finetuning(self.backbone, finetune, rank=lora_rank, alpha=lora_alpha, dropout=lora_dropout, **targets)
 
         if camera_input:
             # The encoder's tokens take VGGT's camera-token slot, so the official token is
