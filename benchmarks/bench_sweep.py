@@ -37,7 +37,8 @@ from typing import Any, Dict, List
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# this checkout's package (not another installed copy), and bench_backbone beside this file
+sys.path[:0] = [str(ROOT), str(Path(__file__).resolve().parent)]
 
 from bench_backbone import analytic_flops  # noqa: E402  (the one FLOP formula of the project)
 
@@ -83,25 +84,17 @@ def mean_over_views(config: Dict[str, Any], fn) -> float:
     return sum(fn(config, s) for s in range(low, high + 1)) / (high - low + 1)  # views drawn uniformly
 
 
-def plans(scale: str, out: Path) -> List[Any]:
-    return [plan_sweep(load_ablation(p), scale, out) for p in sorted((ROOT / "ablations").glob("*.yaml"))]
-
-
-def distinct(all_plans) -> tuple[Dict[str, Any], Dict[str, Any], Dict[str, List[str]]]:
-    """Distinct training configs, distinct test configs (with the checkpoint's training config),
-    and the variants sharing each training config."""
-    fits, tests, names = {}, {}, {}
-    for plan in all_plans:
-        by_name = {s.name: s for s in plan.steps}
-        for step in plan.steps:
-            if step.trains:
-                fits.setdefault(fingerprint(step.fit_config), step.fit_config)
-            source = by_name[step.source].fit_config
-            key = fingerprint(source)
-            names.setdefault(key, [])
-            names[key].append(f"{plan.ablation.name}:{step.name}")
-            tests.setdefault(fingerprint(step.test_config), (step.test_config, source))
-    return fits, tests, names
+def distinct(scale: str, out: Path) -> tuple[Dict[str, Any], Dict[str, Any], Dict[str, List[str]]]:
+    """Sweeping every file into one folder: the training configs it trains (by the variant that
+    trains each), the distinct test configs, and the variants testing each trained checkpoint."""
+    ablations = [load_ablation(p) for p in sorted((ROOT / "ablations").glob("*.yaml"))]
+    plan = plan_sweep(ablations, scale, out)
+    fits = {s.name: s.fit_config for s in plan.steps if s.trains}
+    tests = {fingerprint(s.test_config): s.test_config for s in plan.steps}
+    sharing: Dict[str, List[str]] = {name: [] for name in fits}
+    for step in plan.steps:
+        sharing[step.source].append(step.name)
+    return fits, tests, sharing
 
 
 def shard_bytes_per_model(models: int, size: int) -> float:
@@ -134,22 +127,22 @@ def main() -> None:
         "of the bf16 dense peak.", ""]
 
     with tempfile.TemporaryDirectory() as folder:
-        paper_fits, paper_tests, sharing = distinct(plans("paper", Path(folder) / "paper"))
-        quick_fits, quick_tests, quick_sharing = distinct(plans("quickstart", Path(folder) / "quickstart"))
+        paper_fits, paper_tests, sharing = distinct("paper", Path(folder) / "paper")
+        quick_fits, quick_tests, _ = distinct("quickstart", Path(folder) / "quickstart")
     n_variants = sum(len(v) for v in sharing.values())
     lines += ["## Distinct runs when every table is swept into one folder", "",
               "| scale | variants (all tables) | distinct training configs | distinct test configs |", "|---|---:|---:|---:|",
               f"| paper | {n_variants} | {len(paper_fits)} | {len(paper_tests)} |",
               f"| quickstart | {n_variants} | {len(quick_fits)} | {len(quick_tests)} |", "",
               "Variants sharing one training config at paper scale:", ""]
-    lines += [f"- {', '.join(v)}" for v in sharing.values()]
+    lines += [f"- {name}: {', '.join(v)}" for name, v in sharing.items()]
 
     train_n = round(PAPER_MODELS * SPLITS["train"])
     eval_n = round(PAPER_MODELS * SPLITS["validation"])
     lines += ["", "## Paper scale: compute", "",
               f"Samples: {train_n:,} training, {eval_n:,} validation, {eval_n:,} test "
               f"({PAPER_MODELS:,} models, 90/5/5).", "",
-              "| training config | views | fine-tuning | fwd TFLOP/sample | train TFLOP/sample | epochs | "
+              "| training config (the variant that trains it) | views | fine-tuning | fwd TFLOP/sample | train TFLOP/sample | epochs | "
               "train+val FLOP | " + " | ".join(f"{g} @ {UTILISATION[0]:.0%}" for g in GPUS) + " |",
               "|---|---|---|---:|---:|---:|---:|" + "---:|" * len(GPUS)]
     total_flop = 0.0
@@ -165,7 +158,7 @@ def main() -> None:
         total_flop += flop
         devices = config["trainer"]["devices"]
         times = [flop / (peak * UTILISATION[0] * devices) for peak in GPUS.values()]
-        label = sharing[key][0]
+        label = key
         rows.append(f"| {label} | {low}..{high} | {config['model']['finetune']} | {forward / 1e12:.1f} | "
                     f"{per_sample / 1e12:.1f} | {epochs} | {flop:.2e} | " + " | ".join(hours(t) for t in times) + " |")
         model = dict(config["model"])
@@ -175,7 +168,7 @@ def main() -> None:
         checkpoint_bytes += 2 * (4 * counts["params_total"] + 8 * counts["params_trainable"])  # best + last
     lines += rows
     devices = next(iter(paper_fits.values()))["trainer"]["devices"]
-    example = next(c for k, c in paper_fits.items() if "aggregator:attention" in sharing[k])
+    example = paper_fits["attention"]
     per_sample = mean_over_views(example, train_flops)
     val = backbone_flops(example, example["data"]["eval_views"])["forward"]
     flop = example["trainer"]["max_epochs"] * (per_sample * train_n + val * eval_n)
@@ -188,7 +181,7 @@ def main() -> None:
               f"sample; {example['trainer']['max_epochs']} epochs x ({train_n:,} x {per_sample / 1e12:.1f} T + "
               f"{eval_n:,} validation samples x {val / 1e12:.1f} T) = {flop:.3g} FLOP; / ({devices} GPUs x "
               f"{peak / 1e12:.0f} TFLOP/s x {UTILISATION[0]:.0%}) = {hours(flop / (devices * peak * UTILISATION[0]))}."]
-    test_flop = sum(backbone_flops(c, c["data"]["eval_views"])["forward"] * eval_n for c, _ in paper_tests.values())
+    test_flop = sum(backbone_flops(c, c["data"]["eval_views"])["forward"] * eval_n for c in paper_tests.values())
     lines += ["", f"Training + validation of the {len(paper_fits)} distinct configs: {total_flop:.2e} FLOP; "
               f"the {len(paper_tests)} distinct tests: {test_flop:.2e} FLOP (forward only).", "",
               f"| GPU ({devices} per run, as configs/full.yaml) | utilisation | training + validation | tests | "
@@ -225,7 +218,7 @@ def main() -> None:
               "- logs, metrics and configs: under 1 MB per variant", ""]
 
     lines += ["## Quickstart scale on this CPU", "",
-              "| training config (first variant using it) | fine-tuning | steps | views | est. backbone CPU min/run |",
+              "| training config (the variant that trains it) | fine-tuning | steps | views | est. backbone CPU min/run |",
               "|---|---|---:|---|---:|"]
     quick_total = 0.0
     for key, config in quick_fits.items():
@@ -234,7 +227,7 @@ def main() -> None:
         minutes = config["trainer"]["max_steps"] * per_step / 60
         quick_total += minutes
         low, high = config["data"]["train_views"]
-        lines.append(f"| {quick_sharing[key][0]} | {config['model']['finetune']} | {config['trainer']['max_steps']} | "
+        lines.append(f"| {key} | {config['model']['finetune']} | {config['trainer']['max_steps']} | "
                      f"{low}..{high} | {minutes:.0f} |")
     lines += ["", f"{len(quick_fits)} training runs, about {quick_total:.0f} CPU-minutes of backbone steps "
               f"(the backbone's measured CPU s/step scaled by FLOPs; heads, data loading, validation every 5 "

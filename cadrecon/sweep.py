@@ -1,4 +1,4 @@
-"""``cadrecon sweep ablations/X.yaml -o DIR``: every variant of one paper table, trained and tested.
+"""``cadrecon sweep ablations/X.yaml [Y.yaml ...] -o DIR``: every variant of paper tables, trained and tested.
 
 An ablation file is a base config per scale plus named override sets, and the paper table the
 variants fill (its layout: :mod:`cadrecon.eval.tables`)::
@@ -20,10 +20,10 @@ A file may instead take its variants (and base) from another: ``variants_from: o
 
 Each variant's config is resolved through the LightningCLI parser (so a bad key fails before
 anything runs) and written to ``DIR/<variant>/``; see :mod:`cadrecon.eval.runs` for the layout.
-Runs are keyed by content: a variant whose training config equals another's (in this file, or
-finished in DIR by another table's sweep) reuses its checkpoint, and one whose test config
-equals a finished one reuses its metrics, so sweeping every table into one DIR trains each
-distinct model once. A finished variant is skipped; a failed one is recorded and the sweep
+Runs are keyed by content: a variant whose training config equals another's (in the files swept
+together, or finished in DIR by an earlier sweep) reuses its checkpoint, and one whose test
+config equals a finished one reuses its metrics, so sweeping every table into one DIR
+(``cadrecon sweep ablations/*.yaml -o DIR``) trains each distinct model once. A finished variant is skipped; a failed one is recorded and the sweep
 goes on (the exit status is 1 if any failed).
 
 Launchers: ``local`` runs ``cadrecon fit`` / ``cadrecon test`` subprocesses one after another;
@@ -281,6 +281,7 @@ def parameter_counts(config: Mapping[str, Any]) -> Dict[str, int]:
 class Step:
     """One variant of the sweep: what it runs and whose checkpoint it tests."""
 
+    ablation: Ablation  # the (first) file that defines the variant
     variant: Variant
     test_config: Dict[str, Any]
     fit_config: Optional[Dict[str, Any]]  # None: tests ``source``'s checkpoint
@@ -298,74 +299,86 @@ class Step:
 
 @dataclass
 class SweepPlan:
-    ablation: Ablation
+    ablations: List[Ablation]
     scale: str
     out: Path
-    config_files: List[Path]
     steps: List[Step] = field(default_factory=list)
 
     def step(self, name: str) -> Step:
         return next(s for s in self.steps if s.name == name)
 
 
-def plan_sweep(ablation: Ablation, scale: str, out: Path, extra_configs: Sequence[Path] = (),
+def plan_sweep(ablations: Sequence[Ablation], scale: str, out: Path, extra_configs: Sequence[Path] = (),
                shards: Optional[str] = None, only: Optional[Sequence[str]] = None,
                resolver: Optional[ConfigResolver] = None) -> SweepPlan:
-    """Resolve every variant's configs (training variants first); ``only`` keeps those variants
-    and the variants that train their checkpoints."""
-    if scale not in ablation.bases:
-        raise AblationError(f"{ablation.path}: no base config for scale {scale!r} (has {', '.join(ablation.bases)})")
+    """Resolve every variant's configs: the variants that train (of every file) first, then the
+    ones that test their checkpoints. A variant whose training config equals an earlier one's (or
+    a finished run's in ``out``) tests that checkpoint instead of training; a name in several
+    files must mean the same config. ``only`` keeps those variants and the variants that train
+    their checkpoints."""
+    ablations = list(ablations)
+    resolver = resolver or shared_resolver()
+    out = Path(out).resolve()
     for path in extra_configs:
         if not Path(path).is_file():
             raise AblationError(f"config not found: {path}")
-    resolver = resolver or shared_resolver()
-    out = Path(out).resolve()
-    files = [ablation.bases[scale], *[Path(p).resolve() for p in extra_configs]]
     common = {"data.root": str(Path(shards).resolve())} if shards else {}
+    defined = {name for ablation in ablations for name in ablation.variants}
+    unknown = [n for n in only or () if n not in defined]
+    if unknown:
+        raise AblationError(f"--only names unknown variants {unknown} (variants: {', '.join(sorted(defined))})")
 
-    names = list(ablation.variants)
-    if only:
-        unknown = [n for n in only if n not in ablation.variants]
-        if unknown:
-            raise AblationError(f"{ablation.path}: --only names unknown variants {unknown} "
-                                f"(variants: {', '.join(names)})")
-        needed = set(only) | {ablation.variants[n].checkpoint_from for n in only} - {None}
-        names = [n for n in names if n in needed]
-    ordered = [n for n in names if ablation.variants[n].trains] + [n for n in names if not ablation.variants[n].trains]
-
-    def resolve(variant: Variant, overrides: Mapping[str, Any]) -> Dict[str, Any]:
-        try:
-            return resolver.resolve(files, {**common, **overrides})
-        except Exception as error:  # jsonargparse's ArgumentError, or a path through a scalar
-            raise AblationError(f"{ablation.path}: variant {variant.name!r} does not resolve at scale "
-                                f"{scale!r}: {error}") from None
-
-    plan = SweepPlan(ablation, scale, out, files)
+    plan = SweepPlan(ablations, scale, out)
     trained_by_fingerprint: Dict[str, str] = {}
-    for name in ordered:
-        variant = ablation.variants[name]
-        if variant.trains:
-            fit = place(resolve(variant, variant.train), out / name, out / name / "checkpoints")
-            test = resolve(variant, {**variant.train, **variant.test})
-            fit_fp = fingerprint(fit)
-            finished = _find_finished(out, "fit_fingerprint", fit_fp, exclude=name) if out.is_dir() else None
-            if fit_fp in trained_by_fingerprint:
-                twin = trained_by_fingerprint[fit_fp]
-                plan.steps.append(Step(variant, _test_placed(test, out, name), None, twin,
-                                       note=f"same training config as {twin}"))
-            elif finished is not None:
-                trained_by_fingerprint[fit_fp] = finished.name
-                plan.steps.append(Step(variant, _test_placed(test, out, name), None, finished.name,
-                                       note=f"same training config as {finished.name} (trained before in {out})"))
+    planned: Dict[str, Step] = {}
+    for ablation in ablations:
+        if scale not in ablation.bases:
+            raise AblationError(f"{ablation.path}: no base config for scale {scale!r} "
+                                f"(has {', '.join(ablation.bases)})")
+        files = [ablation.bases[scale], *[Path(p).resolve() for p in extra_configs]]
+
+        def resolve(variant: Variant, overrides: Mapping[str, Any]) -> Dict[str, Any]:
+            try:
+                return resolver.resolve(files, {**common, **overrides})
+            except Exception as error:  # jsonargparse's ArgumentError, or a path through a scalar
+                raise AblationError(f"{ablation.path}: variant {variant.name!r} does not resolve at scale "
+                                    f"{scale!r}: {error}") from None
+
+        names = list(ablation.variants)
+        if only:
+            needed = {n for n in only if n in ablation.variants}
+            needed |= {ablation.variants[n].checkpoint_from for n in needed} - {None}
+            names = [n for n in names if n in needed]
+        variants = [ablation.variants[n] for n in names]
+        for variant in [v for v in variants if v.trains] + [v for v in variants if not v.trains]:
+            name = variant.name
+            if variant.trains:
+                fit = place(resolve(variant, variant.train), out / name, out / name / "checkpoints")
+                test = _test_placed(resolve(variant, {**variant.train, **variant.test}), out, name)
+                fit_fp = fingerprint(fit)
+                finished = _find_finished(out, "fit_fingerprint", fit_fp, exclude=name) if out.is_dir() else None
+                if fit_fp in trained_by_fingerprint and trained_by_fingerprint[fit_fp] != name:
+                    twin = trained_by_fingerprint[fit_fp]
+                    step = Step(ablation, variant, test, None, twin, note=f"same training config as {twin}")
+                elif finished is not None:
+                    trained_by_fingerprint[fit_fp] = finished.name
+                    step = Step(ablation, variant, test, None, finished.name,
+                                note=f"same training config as {finished.name} (trained before in {out})")
+                else:
+                    trained_by_fingerprint[fit_fp] = name
+                    step = Step(ablation, variant, test, fit, name)
             else:
-                trained_by_fingerprint[fit_fp] = name
-                plan.steps.append(Step(variant, _test_placed(test, out, name), fit, name))
-        else:
-            source = ablation.variants[variant.checkpoint_from]
-            test = resolve(variant, {**source.train, **variant.test})
-            # the source may itself test a twin's checkpoint
-            plan.steps.append(Step(variant, _test_placed(test, out, name), None,
-                                   plan.step(source.name).source))
+                source = ablation.variants[variant.checkpoint_from]
+                test = _test_placed(resolve(variant, {**source.train, **variant.test}), out, name)
+                # the source may itself test a twin's checkpoint
+                step = Step(ablation, variant, test, None, planned[source.name].source)
+            if name in planned:
+                if fingerprint(planned[name].test_config) != fingerprint(step.test_config):
+                    raise AblationError(f"variant {name!r} means different configs in {planned[name].ablation.path} "
+                                        f"and {ablation.path}: give one of them another name")
+                continue
+            planned[name] = step
+    plan.steps = [s for s in planned.values() if s.trains] + [s for s in planned.values() if not s.trains]
     return plan
 
 
@@ -411,11 +424,11 @@ def _tail(path: Path, lines: int = 25) -> str:
         return ""
 
 
-def rebuild_summary(out: Path, ablation: Optional[Ablation] = None, scale: Optional[str] = None) -> Dict[str, Any]:
+def rebuild_summary(out: Path, ablations: Sequence[Ablation] = (), scale: Optional[str] = None) -> Dict[str, Any]:
     """DIR/sweep.json from the variant folders, keeping the tables of earlier sweeps into DIR."""
     summary_path = out / SWEEP_FILE
     summary = read_json(summary_path) if summary_path.is_file() else {"tables": {}}
-    if ablation is not None:
+    for ablation in ablations:
         summary["tables"][ablation.name] = {**ablation.table.to_dict(), "ablation": str(ablation.path.resolve()),
                                             "scale": scale, "gallery": ablation.gallery}
     variants = {}
@@ -492,7 +505,7 @@ class LocalRunner:
         paths.config.write_text(_dump(step.test_config))
         if step.trains:
             paths.fit_config.write_text(_dump(step.fit_config))
-        self._update(step, variant=step.name, ablation=str(self.plan.ablation.path.resolve()), scale=self.plan.scale,
+        self._update(step, variant=step.name, ablation=str(step.ablation.path.resolve()), scale=self.plan.scale,
                      trains=step.trains, source=step.source, note=step.note, test_fingerprint=test_fp,
                      fit_fingerprint=fit_fp, status="running", error=None)
 
@@ -612,7 +625,7 @@ def _write_configs(plan: SweepPlan, step: Step, paths: VariantPaths) -> None:
     paths.config.write_text(_dump(step.test_config))
     if step.trains:
         paths.fit_config.write_text(_dump(step.fit_config))
-    record = {**_record(paths), "variant": step.name, "ablation": str(plan.ablation.path.resolve()), "scale": plan.scale,
+    record = {**_record(paths), "variant": step.name, "ablation": str(step.ablation.path.resolve()), "scale": plan.scale,
               "trains": step.trains, "source": step.source, "note": step.note,
               "test_fingerprint": fingerprint(step.test_config),
               "fit_fingerprint": fingerprint(step.fit_config) if step.trains else None}
@@ -634,7 +647,7 @@ def write_slurm(plan: SweepPlan, sweep_args: Sequence[str]) -> Path:
     script = plan.out / "sweep.sbatch"
     script.write_text(
         "#!/bin/bash\n"
-        f"#SBATCH --job-name=cadrecon-{plan.ablation.name}\n"
+        f"#SBATCH --job-name=cadrecon-{plan.ablations[0].name if len(plan.ablations) == 1 else 'sweep'}\n"
         f"#SBATCH --output={plan.out}/slurm-%A_%a.out\n"
         "#SBATCH --nodes=1\n#SBATCH --ntasks-per-node=1\n"  # Lightning starts one process per device
         f"{gpus}"
@@ -659,41 +672,43 @@ def write_slurm(plan: SweepPlan, sweep_args: Sequence[str]) -> Path:
 
 
 # ------------------------------------------------------------------------------- main
-def sweep(ablation: str, out: str, scale: str = "paper", only: Optional[Sequence[str]] = None,
+def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: Optional[Sequence[str]] = None,
           launcher: str = "local", shards: Optional[str] = None, config: Sequence[str] = ()) -> Dict[str, Any]:
     """Run (``local``), print (``print``) or write a SLURM array for (``slurm``) every variant of
-    the ablation file; returns the sweep summary (DIR/sweep.json's content)."""
+    the ablation files; returns the sweep summary (DIR/sweep.json's content, plus ``statuses``
+    of this run's variants for ``local``)."""
     if launcher not in LAUNCHERS:
         raise AblationError(f"launcher must be one of {', '.join(LAUNCHERS)}, got {launcher!r}")
-    loaded = load_ablation(ablation)
-    _progress(f"resolving {len(loaded.variants)} variants of {loaded.path} at scale {scale}")
+    loaded = [load_ablation(a) for a in ([ablations] if isinstance(ablations, (str, Path)) else ablations)]
+    _progress(f"resolving {sum(len(a.variants) for a in loaded)} variants of "
+              f"{', '.join(str(a.path) for a in loaded)} at scale {scale}")
     plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only)
     plan.out.mkdir(parents=True, exist_ok=True)
+    summary = rebuild_summary(plan.out, loaded, scale)  # a report of DIR has the tables while runs go on
     # this sweep again, as a command (what cluster tasks run, and what collects printed runs)
-    args = [str(loaded.path.resolve()), "-o", str(plan.out), "--scale", scale]
+    args = [*(str(a.path.resolve()) for a in loaded), "-o", str(plan.out), "--scale", scale]
     args += ["--shards", str(Path(shards).resolve())] if shards else []
     args += [a for c in config for a in ("--config", str(Path(c).resolve()))]
     if launcher == "print":
-        lines = print_commands(plan)
-        print("\n".join(lines))
+        print("\n".join(print_commands(plan)))
         collect = ["cadrecon", "sweep", *args, *(["--only", *only] if only else [])]
         print(f"# then collect the metrics (runs nothing that finished): {shlex.join(collect)}")
+        summary = rebuild_summary(plan.out)
     elif launcher == "slurm":
         script = write_slurm(plan, args)
         print(f"bash {plan.out / 'submit.sh'}   # submits {script}")
-    summary = rebuild_summary(plan.out, loaded, scale) if launcher != "local" else None
-    if launcher == "local":
-        rebuild_summary(plan.out, loaded, scale)  # a report of DIR has this table while the sweep runs
+        summary = rebuild_summary(plan.out)
+    else:
         statuses = LocalRunner(plan).run()
-        summary = rebuild_summary(plan.out, loaded, scale)
-        summary["statuses"] = statuses
+        summary = {**rebuild_summary(plan.out), "statuses": statuses}
     return summary
 
 
 def main(argv: Optional[List[str]] = None) -> None:
     parser = argparse.ArgumentParser(prog="cadrecon sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("ablation", help="ablation file (ablations/*.yaml)")
+    parser.add_argument("ablations", nargs="+", metavar="ABLATION",
+                        help="ablation files (ablations/*.yaml); several share their runs where configs agree")
     parser.add_argument("-o", "--out", required=True, help="sweep folder (one folder per variant)")
     parser.add_argument("--scale", default="paper", help="which base config of the file (paper, quickstart)")
     parser.add_argument("--only", nargs="+", metavar="NAME",
@@ -707,7 +722,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     options = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        summary = sweep(options.ablation, options.out, options.scale, options.only, options.launcher,
+        summary = sweep(options.ablations, options.out, options.scale, options.only, options.launcher,
                         options.shards, options.config)
     except (AblationError, TableSpecError) as error:
         parser.error(str(error))

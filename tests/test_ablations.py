@@ -35,7 +35,7 @@ def resolver() -> ConfigResolver:
 def plans(resolver, tmp_path_factory):
     """(file stem, scale) -> the resolved sweep plan."""
     out = tmp_path_factory.mktemp("plans")
-    return {(path.stem, scale): plan_sweep(load_ablation(path), scale, out, resolver=resolver)
+    return {(path.stem, scale): plan_sweep([load_ablation(path)], scale, out, resolver=resolver)
             for path in ABLATIONS for scale in SCALES}
 
 
@@ -108,9 +108,28 @@ def test_the_paper_scale_sweep_trains_the_full_model_once(plans):
     assert fingerprint(step("camera", "camera_output").test_config) == \
         fingerprint(step("selection_terms", "random_views").test_config)
     assert fingerprint(step("views", "views_1").test_config) == fingerprint(step("comparison", "ours_single").test_config)
-    distinct_fits = {fingerprint(s.fit_config) for (_, scale), plan in plans.items() if scale == "paper"
-                     for s in plan.steps if s.trains}
-    assert len(distinct_fits) == 8  # full, sft, no camera, camera input, max, mean, DeepCAD*, DeepCAD-Mv
+
+
+def test_sweeping_every_table_together_trains_each_distinct_model_once(resolver, tmp_path):
+    plan = plan_sweep([load_ablation(p) for p in ABLATIONS], "paper", tmp_path, resolver=resolver)
+    trained = [s.name for s in plan.steps if s.trains]
+    # the full model, SFT, no camera, camera input only, max, mean, DeepCAD*, DeepCAD-Mv
+    assert len(trained) == 8 and len({fingerprint(plan.step(n).fit_config) for n in trained}) == 8
+    assert plan.step("lora").source == plan.step("ours").source == plan.step("views_3").source
+    assert plan.step(plan.step("lora").source).trains
+    assert len(plan.steps) == len({n for p in ABLATIONS for n in load_ablation(p).variants})
+    assert plan.steps[:8] == [plan.step(n) for n in trained]  # cluster tasks that train come first
+
+
+def test_a_name_means_one_config_across_files(tmp_path, resolver):
+    files = []
+    for name, aggregator in (("one", "max"), ("two", "mean")):
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(yaml.safe_dump({"base": BASE, "table": TABLE,
+                                        "variants": {"a": {"train": {"model.aggregator": aggregator}}}}))
+        files.append(load_ablation(path))
+    with pytest.raises(AblationError, match="variant 'a' means different configs"):
+        plan_sweep(files, "paper", tmp_path / "out", resolver=resolver)
 
 
 def test_selection_rows_use_the_lambdas_they_show(plans):
@@ -118,7 +137,7 @@ def test_selection_rows_use_the_lambdas_they_show(plans):
 
     for table in ("selection_terms", "primitives"):
         plan = plans[(table, "paper")]
-        for row in plan.ablation.table.rows:
+        for row in plan.ablations[0].table.rows:
             data = plan.step(row.variant).test_config["data"]
             policy = build_policy({"name": data["selection"], **(data.get("selection_kwargs") or {})})
             if row.text["lambda_c"] == "-":
@@ -174,4 +193,4 @@ def test_malformed_files_fail_naming_the_problem(tmp_path, data, message):
 def test_an_unknown_config_key_fails_naming_the_variant(tmp_path, resolver):
     path = _write(tmp_path, {"base": BASE, "table": TABLE, "variants": {"a": {"train": {"model.aggregater": "max"}}}})
     with pytest.raises(AblationError, match=r"variant 'a' does not resolve.*aggregater"):
-        plan_sweep(load_ablation(path), "paper", tmp_path / "out", resolver=resolver)
+        plan_sweep([load_ablation(path)], "paper", tmp_path / "out", resolver=resolver)

@@ -36,7 +36,7 @@ def _fake_sweep(out: Path, tables=("views", "comparison")) -> dict[str, dict]:
             write_json(paths.metrics, values)
             write_json(paths.record, {"variant": name, "status": "done", "trains": True, "source": name})
             paths.config.write_text(f"model:\n  aggregator: attention  # {name}\n")
-        rebuild_summary(out, ablation, "quickstart")
+        rebuild_summary(out, [ablation], "quickstart")
     return metrics
 
 
