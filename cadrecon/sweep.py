@@ -710,7 +710,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("ablations", nargs="+", metavar="ABLATION",
                         help="ablation files (ablations/*.yaml); several share their runs where configs agree")
     parser.add_argument("-o", "--out", required=True, help="sweep folder (one folder per variant)")
-    parser.add_argument("--scale", default="paper", help="which base config of the file (paper, quickstart)")
+    parser.add_argument("--scale", default="paper",
+                        help="which base config of the files: paper or quickstart (default: %(default)s)")
     parser.add_argument("--only", nargs="+", metavar="NAME",
                         help="these variants (and the variants that train the checkpoints they test)")
     parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
