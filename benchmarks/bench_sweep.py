@@ -43,7 +43,6 @@ sys.path[:0] = [str(ROOT), str(Path(__file__).resolve().parent)]
 from bench_backbone import analytic_flops  # noqa: E402  (the one FLOP formula of the project)
 
 from cadrecon.models.backbones import build as build_backbone  # noqa: E402
-from cadrecon.models.finetune import LORA_TARGETS  # noqa: E402
 from cadrecon.sweep import fingerprint, load_ablation, parameter_counts, plan_sweep  # noqa: E402
 
 PAPER_MODELS = 208_853
@@ -161,10 +160,7 @@ def main() -> None:
         label = key
         rows.append(f"| {label} | {low}..{high} | {config['model']['finetune']} | {forward / 1e12:.1f} | "
                     f"{per_sample / 1e12:.1f} | {epochs} | {flop:.2e} | " + " | ".join(hours(t) for t in times) + " |")
-        model = dict(config["model"])
-        if model["finetune"] == "lora" and model.get("lora_targets") is None:
-            model["lora_targets"] = list(LORA_TARGETS)  # the fine-tuning module's default targets
-        counts = parameter_counts({**config, "model": model})
+        counts = parameter_counts(config)
         checkpoint_bytes += 2 * (4 * counts["params_total"] + 8 * counts["params_trainable"])  # best + last
     lines += rows
     devices = next(iter(paper_fits.values()))["trainer"]["devices"]
