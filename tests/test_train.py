@@ -77,28 +77,38 @@ def _final_state(run_dir: Path) -> dict:
 
 @pytest.mark.slow
 def test_killed_fit_resumes_exactly(tiny_shards, tmp_path):
-    """SIGKILL a run after its first mid-epoch checkpoint, resume it, and compare with a run
-    that was never interrupted: same global step, same weights, same logged losses."""
-    steps = ["--trainer.max_steps=6", "--checkpoint.every_n_train_steps=2", "--trainer.limit_val_batches=0",
-             "--checkpoint.monitor=null"]
+    """SIGKILL a run after its first mid-epoch checkpoints, resume it from the newest complete one,
+    and compare with a run that was never interrupted: same global step, same weights."""
+    total = 30
+    steps = [f"--trainer.max_steps={total}", "--checkpoint.every_n_train_steps=2", "--checkpoint.save_top_k=-1",
+             "--trainer.limit_val_batches=0", "--checkpoint.monitor=null"]
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     _run(_fit_command(tiny_shards, clean, *steps))
 
     process = subprocess.Popen(_fit_command(tiny_shards, killed, *steps), env=_env(), cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    checkpoint = killed / "checkpoints" / "last.ckpt"
+    folder = killed / "checkpoints"
     deadline = time.time() + 300
-    while not checkpoint.is_file() and process.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.3)  # let the checkpoint file be completely written
+    while len(list(folder.glob("*step=*.ckpt"))) < 2 and process.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
     process.send_signal(signal.SIGKILL)
     process.wait(timeout=60)
-    interrupted_at = torch.load(checkpoint, map_location="cpu", weights_only=True)["global_step"]
-    assert 0 < interrupted_at < 6, "the run was not interrupted mid-training"
 
-    _run(_fit_command(tiny_shards, killed, *steps, f"--ckpt_path={checkpoint}"))
+    def loadable(path: Path) -> bool:  # the kill may cut the checkpoint being written
+        try:
+            torch.load(path, map_location="cpu", weights_only=True)
+            return True
+        except Exception:
+            return False
+
+    saved = sorted(folder.glob("*step=*.ckpt"), key=lambda p: int(p.stem.split("step=")[1].split("-")[0]))
+    resume_from = [p for p in saved if loadable(p)][-1]
+    interrupted_at = torch.load(resume_from, map_location="cpu", weights_only=True)["global_step"]
+    assert 0 < interrupted_at < total, "the run was not interrupted mid-training"
+
+    _run(_fit_command(tiny_shards, killed, *steps, f"--ckpt_path={resume_from}"))
     a, b = _final_state(clean), _final_state(killed)
-    assert a["global_step"] == b["global_step"] == 6
+    assert a["global_step"] == b["global_step"] == total
     for name, value in a["state_dict"].items():
         torch.testing.assert_close(b["state_dict"][name], value, rtol=0, atol=0, msg=name)
 
