@@ -81,6 +81,7 @@ def test_killed_fit_resumes_exactly(tiny_shards, tmp_path):
     and compare with a run that was never interrupted: same global step, same weights."""
     total = 30
     steps = [f"--trainer.max_steps={total}", "--checkpoint.every_n_train_steps=2", "--checkpoint.save_top_k=-1",
+             "--checkpoint.filename={epoch}-{step}",
              "--trainer.limit_val_batches=0", "--checkpoint.monitor=null"]
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     _run(_fit_command(tiny_shards, clean, *steps))
