@@ -63,7 +63,8 @@ def tiny_checkpoint(tmp_path_factory, deepcad_fixtures) -> Path:
     vec = np.load(deepcad_fixtures / "reference" / "vec" / f"{TRAINED_ON}.npy")
     size = config["data"]["image_size"]
     rgb, K, E = render_orbit(vec, 4, size, seed=0)
-    sample = ModelSample(TRAINED_ON, rgb, K, E, vec, np.zeros((8096, 3), np.float32), {})
+    sample = ModelSample(id=TRAINED_ON, frames=list(range(len(rgb))), images=rgb, intrinsics=K, extrinsics=E,
+                         cad=vec, points=np.zeros((8096, 3), np.float32), meta={})
     batch = collate_items([sample_to_item(sample, [0, 1, 2], size)])
 
     class OneBatch(ShardDataModule):
