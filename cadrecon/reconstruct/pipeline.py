@@ -155,7 +155,7 @@ def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: Opti
         E = torch.eye(3, 4).expand(views, 3, 4)
     device = model.device
     batch = {
-        "images": pixels[None].to(device),  # (1, K, 3, S, S)
+        "images": pixels[None].to(device).float().div_(255.0),  # (1, K, 3, S, S) uint8 -> [0, 1]
         "view_mask": torch.ones(1, views, dtype=torch.bool, device=device),
         "has_camera": torch.full((1, views), use_cameras, dtype=torch.bool, device=device),
         "intrinsics": K[None].to(device),
