@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # measure this working tree, not whichever cadrecon is installed
 CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
 PAPER_MODELS = 208_853
 VIEWS, SIZE = 36, 224
@@ -87,18 +88,29 @@ def stage_costs(n: int) -> Dict[str, float]:
     return {stage: 1000.0 * seconds / n for stage, seconds in totals.items()}
 
 
-def run_build(arguments: List[str], out: Path) -> Dict[str, Any]:
-    """One ``cadrecon data build`` in a fresh process; its manifest plus wall time and size."""
-    shutil.rmtree(out, ignore_errors=True)
-    command = [sys.executable, "-m", "cadrecon.cli", "data", "build", *arguments, "-o", str(out), "--no-progress"]
-    started = time.perf_counter()
-    subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    wall = time.perf_counter() - started
+def run_build(arguments: List[str], out: Path, reuse: bool) -> Dict[str, Any]:
+    """One ``cadrecon data build`` in a fresh process; its manifest plus wall time and size.
+
+    ``reuse`` keeps a finished build of the same command in ``out`` (its recorded wall time).
+    """
+    record = out / "bench.json"
+    command_line = "cadrecon data build " + " ".join(arguments)
+    reused = reuse and record.is_file() and json.loads(record.read_text())["command"] == command_line
+    if reused:
+        wall = json.loads(record.read_text())["wall_s"]
+    else:
+        shutil.rmtree(out, ignore_errors=True)
+        command = [sys.executable, "-m", "cadrecon.cli", "data", "build", *arguments, "-o", str(out),
+                   "--no-progress"]
+        started = time.perf_counter()
+        subprocess.run(command, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wall = time.perf_counter() - started
+        record.write_text(json.dumps({"command": command_line, "wall_s": wall}))
     manifest = json.loads((out / "manifest.json").read_text())
     size = sum(p.stat().st_size for p in out.glob("*.tar"))
     run = manifest["run"]
     processed = run["models_processed"]
-    return {"command": "cadrecon data build " + " ".join(arguments), "wall_s": wall, "manifest": manifest,
+    return {"command": command_line, "wall_s": wall, "manifest": manifest, "reused": reused,
             "models": processed, "written": manifest["models"]["written"], "bytes": size,
             "models_per_s_wall": processed / wall, "worker_cpu_per_model": run["worker_cpu_s_per_model"],
             "parent_cpu_per_model": run["parent_cpu_s"] / processed}
@@ -147,6 +159,8 @@ def main() -> None:
     parser.add_argument("--loader-batches", type=int, default=40, help="training batches (of 8) per loader run")
     parser.add_argument("--workdir", default="/tmp/cadrecon-bench-data")
     parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "data.md"))
+    parser.add_argument("--reuse", action="store_true",
+                        help="keep finished builds of the same commands in --workdir (their recorded times)")
     args = parser.parse_args()
     import torch
 
@@ -159,18 +173,20 @@ def main() -> None:
 
     stages = stage_costs(args.stage_models)
     print("stages (CPU ms/model):", {k: round(v, 1) for k, v in stages.items()}, flush=True)
-    synth = run_build(["--source", "synth", "-n", str(args.models), "--seed", "1", *build_args], work / "synth")
+    synth = run_build(["--source", "synth", "-n", str(args.models), "--seed", "1", *build_args], work / "synth",
+                      args.reuse)
     print("synth build:", {k: v for k, v in synth.items() if k != "manifest"}, flush=True)
-    deepcad = run_build(["--source", "deepcad", "--root", str(CAD_JSON), *build_args], work / "deepcad")
+    deepcad = run_build(["--source", "deepcad", "--root", str(CAD_JSON), *build_args], work / "deepcad",
+                        args.reuse)
     print("deepcad build:", {k: v for k, v in deepcad.items() if k != "manifest"}, flush=True)
-    loaders = {w: loader_rates(work / "synth", w, args.loader_batches) for w in (0, 2)}
+    loaders = {w: loader_rates(work / "synth", w, args.loader_batches) for w in (0, 1, 2)}
     print("loader:", loaders, flush=True)
     evals = {policy: eval_rates(work / "synth", policy) for policy in ("uniform", "gad")}
     print("eval:", evals, flush=True)
     scale = None
     if args.scale_models:
         scale = run_build(["--source", "synth", "-n", str(args.scale_models), "--seed", "2", *build_args],
-                          work / "scale")
+                          work / "scale", args.reuse)
         print("scale build:", {k: v for k, v in scale.items() if k != "manifest"}, flush=True)
     load_after = os.getloadavg()[0]
 
@@ -206,6 +222,9 @@ def main() -> None:
                      f"{result['parent_cpu_per_model']:.3f} | {idle_rate(result, cores, args.workers):.2f} |")
     lines += [
         "",
+        "Wall time is the whole command, its start (about 3 s of imports and worker start-up) included;",
+        "the scale build below is the steadier whole-build figure.",
+        "",
         f"Commands: `{synth['command']}`, `{deepcad['command']}`.",
         "",
         "## Loader (target >= 200 samples/s)",
@@ -219,6 +238,13 @@ def main() -> None:
     for policy, rates in evals.items():
         lines.append(f"| evaluation, 8 views chosen by `{policy}` (all 36 frames decoded) | 0 | {rates['samples']} | "
                      f"{rates['per_s_wall']:.0f} | {rates['per_cpu_s']:.0f} |")
+    lines += [
+        "",
+        "Batches leave the loader with uint8 images (the DataModule makes them float on the device).",
+        "Loader workers pay for each batch's fresh shared memory and the hand-over to the main process,",
+        "so a worker reads fewer samples per CPU-second than the main process does; on two cores they",
+        "pay off only while the main process is busy with the model.",
+    ]
     if scale is not None:
         per_model = scale["bytes"] / scale["written"]
         idle = idle_rate(scale, cores, args.workers)
@@ -234,7 +260,8 @@ def main() -> None:
             f"{PAPER_MODELS / idle / 3600:.1f} h on one idle 2-core machine at the idle estimate "
             f"({PAPER_MODELS / scale['models_per_s_wall'] / 3600:.0f} h at this run's wall rate); "
             f"`--parts P` divides the time by the P machines",
-            f"- command: `{scale['command']}`",
+            f"- command: `{scale['command']}`"
+            + (" (this build was kept from an earlier run of this script: `--reuse`)" if scale["reused"] else ""),
         ]
     Path(args.output).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.output}")

@@ -54,8 +54,10 @@ def datamodule(root: Path, **overrides) -> ShardDataModule:
 
 def test_training_batches_follow_the_contract(shards: Path) -> None:
     dm = datamodule(shards, image_size=28)
-    batches = list(dm.train_dataloader())
-    assert len(batches) == 6  # ceil(11 samples / batch size 2)
+    loaded = list(dm.train_dataloader())
+    assert len(loaded) == 6  # ceil(11 samples / batch size 2)
+    assert all(batch["images"].dtype == torch.uint8 for batch in loaded)  # until the device
+    batches = [dm.on_after_batch_transfer(batch, 0) for batch in loaded]
     n_views = Counter()
     for batch in batches:
         B, S = batch["images"].shape[:2]
@@ -127,8 +129,8 @@ def test_resize_views_keeps_pixel_centres() -> None:
     image = np.full((1, 56, 56, 3), 255, np.uint8)
     image[0, 20:24, 36:40] = 0  # a dark 4x4 block centred on pixel (37.5, 21.5)
     resized, K_small = resize_views(image, K, 28)
-    assert resized.dtype == torch.uint8 and resized.shape == (1, 3, 28, 28)
-    weight = 1.0 - resized[0, 0].numpy() / 255.0  # (28, 28), dark = heavy
+    assert resized.dtype == torch.uint8 and resized.shape == (1, 28, 28, 3)
+    weight = 1.0 - resized[0, ..., 0].numpy() / 255.0  # (28, 28), dark = heavy
     v, u = np.mgrid[0:28, 0:28]
     centroid = (float((u * weight).sum() / weight.sum()), float((v * weight).sum() / weight.sum()))
     # within the 8-bit rounding of the resized pixels

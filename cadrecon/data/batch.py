@@ -20,12 +20,21 @@ real ones (training batches draw one view count per batch, so they are never pad
 
 The GT cameras are always in the batch, also when ``has_camera`` is False, so that the camera
 decoder is supervised in the no-camera ablation too.
+
+The DataModule's loaders carry ``images`` as uint8 (B, S, H, W, 3), channels-last as decoded,
+and ``ShardDataModule`` turns them into the float32 (B, S, 3, H, W) above in
+``on_after_batch_transfer``, i.e. on the device, so a model's step always receives floats.
+Shipping uint8 out of the loader workers halves their CPU time (a quarter of the bytes through
+shared memory, whose fresh pages cost a page fault each, no float pass, no transpose on the CPU;
+measured with ``benchmarks/bench_data.py``) and quarters the host-to-device copy.
+Code that iterates those loaders itself applies :func:`images_to_float`;
+:func:`collate_items` called directly gives floats.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -36,16 +45,26 @@ from cadrecon.cad.deepcad_io import pad_vector
 
 @dataclass
 class ModelSample:
-    """One decoded shard sample: the frames asked for, every camera, the program and GT points."""
+    """One decoded shard sample: the frames asked for, every camera, the program and GT points.
+
+    ``images`` holds the decoded frames only, ``frames`` says which (trajectory indices,
+    ascending); by default every frame, so ``images[v]`` is frame ``v``.
+    """
 
     id: str
-    frames: List[int]  # trajectory indices of ``images``, ascending
     images: np.ndarray  # (len(frames), H, W, 3) uint8
     intrinsics: np.ndarray  # (V, 3, 3), every frame of the trajectory
     extrinsics: np.ndarray  # (V, 3, 4)
     cad: np.ndarray  # (N, 17) int, ending with EOS
     points: np.ndarray  # (8096, 3)
     meta: Dict[str, Any]
+    frames: Optional[List[int]] = None
+
+    def __post_init__(self) -> None:
+        if self.frames is None:
+            self.frames = list(range(len(self.images)))
+        if len(self.frames) != len(self.images):
+            raise ValueError(f"sample {self.id}: {len(self.images)} images for frames {self.frames}")
 
     @property
     def num_frames(self) -> int:
@@ -54,20 +73,21 @@ class ModelSample:
 
 def resize_views(images: np.ndarray, intrinsics: np.ndarray, size: int | Sequence[int]
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V, H, W, 3) uint8 -> (V, 3, h, w) uint8 and the intrinsics rescaled to the new pixels.
+    """(V, H, W, 3) uint8 -> (V, h, w, 3) uint8 and the intrinsics rescaled to the new pixels.
 
-    Resizing is antialiased bilinear, rounded back to 8 bits: images stay uint8 until the batch
-    is assembled, where they become floats in one pass. Pixel centres stay consistent: with
-    OpenCV's integer pixel centres, a point at pixel u maps to (u + 0.5) s - 0.5, so fx scales
-    by s and cx becomes (cx + 0.5) s - 0.5.
+    Resizing is antialiased bilinear, rounded back to 8 bits: images stay uint8 and
+    channels-last until :func:`images_to_float`. Pixel centres stay consistent: with OpenCV's
+    integer pixel centres, a point at pixel u maps to (u + 0.5) s - 0.5, so fx scales by s and
+    cx becomes (cx + 0.5) s - 0.5.
     """
     h, w = (size, size) if isinstance(size, int) else tuple(size)
-    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)  # (V, 3, H, W), a view
-    src_h, src_w = x.shape[-2:]
+    x = torch.from_numpy(np.ascontiguousarray(images))  # (V, H, W, 3)
+    src_h, src_w = x.shape[1:3]
     K = torch.from_numpy(np.asarray(intrinsics, dtype=np.float32)).clone()
     if (src_h, src_w) != (h, w):
-        x = F.interpolate(x.float(), size=(h, w), mode="bilinear", align_corners=False, antialias=True)
-        x = x.round_().clamp_(0, 255).to(torch.uint8)
+        x = F.interpolate(x.permute(0, 3, 1, 2).float(), size=(h, w), mode="bilinear", align_corners=False,
+                          antialias=True)  # (V, 3, h, w)
+        x = x.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()  # (V, h, w, 3)
         sx, sy = w / src_w, h / src_h
         K[:, 0, 0] *= sx
         K[:, 1, 1] *= sy
@@ -79,7 +99,7 @@ def resize_views(images: np.ndarray, intrinsics: np.ndarray, size: int | Sequenc
 def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | Sequence[int],
                    use_cameras: bool = True) -> Dict[str, Any]:
     """Keep ``views`` (trajectory frame indices, in the order given; each must be decoded) and
-    prepare them for the model; images stay uint8 (V, 3, h, w) until :func:`collate_items`."""
+    prepare them for the model; images stay uint8 (V, h, w, 3) until :func:`images_to_float`."""
     views = list(views)
     position = {frame: row for row, frame in enumerate(sample.frames)}
     missing = [v for v in views if v not in position]
@@ -101,9 +121,20 @@ def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | 
     }
 
 
-def collate_items(items: List[Dict[str, Any]]) -> Dict[str, Any]:
+def _batch_tensor(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
+    """An empty batch tensor; in a loader worker it is made in shared memory (as torch's
+    default_collate does), so that handing it to the main process copies nothing."""
+    out = torch.empty(tuple(shape), dtype=dtype)
+    return out.share_memory_() if torch.utils.data.get_worker_info() is not None else out
+
+
+def collate_items(items: List[Dict[str, Any]], float_images: bool = True) -> Dict[str, Any]:
     """Stack items into a batch (see the module docstring), padding the view axis to the
-    largest view count; each tensor is written once into its preallocated batch tensor."""
+    largest view count; each tensor is written once into its batch tensor.
+
+    ``float_images=False`` leaves the images as the loaders carry them, uint8 (B, S, H, W, 3)
+    channels-last, padded with 255, for :func:`images_to_float` to convert on the device.
+    """
     n_views = max(item["images"].shape[0] for item in items)
     batch_size = len(items)
 
@@ -112,29 +143,38 @@ def collate_items(items: List[Dict[str, Any]]) -> Dict[str, Any]:
         view when ``fill`` is None (cameras: keeps every padded pose finite, so no masked-out
         NaN leaks into a sum)."""
         first = items[0][key]
-        out = torch.empty((batch_size, n_views, *first.shape[1:]), dtype=first.dtype)
-        if fill is not None:
-            out.fill_(fill)
+        out = _batch_tensor((batch_size, n_views, *first.shape[1:]), first.dtype)
         for row, item in enumerate(items):
             x = item[key]
             out[row, :len(x)] = x
-            if fill is None:
-                out[row, len(x):] = x[-1]
+            if len(x) < n_views:
+                out[row, len(x):] = x[-1] if fill is None else fill
         return out
 
+    def stacked(key: str) -> torch.Tensor:
+        first = items[0][key]
+        return torch.stack([item[key] for item in items],
+                           out=_batch_tensor((batch_size, *first.shape), first.dtype))
+
     batch: Dict[str, Any] = {"id": [item["id"] for item in items]}
-    pixels = padded("images", 255)  # (B, S, 3, H, W) uint8, padded white like the renders' background
-    # The float images are by far the largest tensor: written once, in a loader worker straight
-    # into shared memory (as torch's default_collate does), instead of being copied there later.
-    images = torch.empty(pixels.shape, dtype=torch.float32)
-    if torch.utils.data.get_worker_info() is not None:
-        images = images.share_memory_()
-    batch["images"] = images.copy_(pixels).mul_(1.0 / 255.0)
+    batch["images"] = padded("images", 255)  # (B, S, H, W, 3) uint8, padded white like the renders' background
     batch["intrinsics"] = padded("intrinsics", None)
     batch["extrinsics"] = padded("extrinsics", None)
     batch["has_camera"] = padded("has_camera", False)
     batch["view_index"] = padded("view_index", -1)
     batch["view_mask"] = batch["view_index"] >= 0
     for key in ("cad", "cad_length", "points"):
-        batch[key] = torch.stack([item[key] for item in items])
+        batch[key] = stacked(key)
+    return images_to_float(batch) if float_images else batch
+
+
+def images_to_float(batch: Dict[str, Any]) -> Dict[str, Any]:
+    """The loaders' uint8 (B, S, H, W, 3) images -> the model's float32 (B, S, 3, H, W) in
+    [0, 1], where they are (on the GPU when called from ``on_after_batch_transfer``): one copy
+    that also moves the channels first. Float images are left as they are."""
+    images = batch["images"]
+    if images.dtype == torch.uint8:
+        B, S, H, W, C = images.shape
+        out = torch.empty((B, S, C, H, W), dtype=torch.float32, device=images.device)
+        batch["images"] = out.copy_(images.permute(0, 1, 4, 2, 3)).mul_(1.0 / 255.0)
     return batch

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from cadrecon.data.batch import collate_items, sample_to_item
+from cadrecon.data.batch import collate_items, images_to_float, sample_to_item
 from cadrecon.data.reading import (
     ShardError,
     SkippedShards,
@@ -31,7 +31,8 @@ from cadrecon.data.reading import (
 
 
 class TrainStream(IterableDataset):
-    """Endless shuffled samples, cut into a fixed number of batches per epoch.
+    """Endless shuffled samples, cut into a fixed number of batches per epoch (uint8 images,
+    see :mod:`cadrecon.data.batch`).
 
     Each rank yields exactly ``batches_per_rank`` batches per epoch, shared out over its
     loader workers, so DDP ranks never wait on each other at the end of an epoch. All samples
@@ -95,7 +96,7 @@ class TrainStream(IterableDataset):
                     continue  # the next sample of the buffer takes its place
                 items.append(sample_to_item(sample, frames, self.image_size, self.use_cameras))
             if not replay:
-                yield collate_items(items)
+                yield collate_items(items, float_images=False)
 
 
 class EpochLoader(DataLoader):
@@ -167,10 +168,10 @@ class EvalStream(IterableDataset):
             frames = policy.select(candidates, self.n_views)
             items.append(sample_to_item(sample, frames, self.image_size, self.use_cameras))
             if len(items) == self.batch_size:
-                yield collate_items(items)
+                yield collate_items(items, float_images=False)
                 items = []
         if items:
-            yield collate_items(items)
+            yield collate_items(items, float_images=False)
 
 
 class ShardDataModule(pl.LightningDataModule):
@@ -262,6 +263,10 @@ class ShardDataModule(pl.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self.eval_dataloader("test")
+
+    def on_after_batch_transfer(self, batch: Dict[str, Any], dataloader_idx: int) -> Dict[str, Any]:
+        """The loaders' uint8 images -> float32 in [0, 1], on the device (see :mod:`cadrecon.data.batch`)."""
+        return images_to_float(batch)
 
     def skipped_shards(self) -> Dict[str, List[str]]:
         """Lenient mode: the damaged shards this rank's loaders skipped, per split."""

@@ -1,7 +1,8 @@
 """Reading shards (DESIGN.md §3): tar members -> ``ModelSample``, divided over ranks and workers.
 
-Shards are plain WebDataset tars (``webdataset.WebDataset`` reads them as they are); reading
-them here with ``tarfile`` keeps two things exact that a generic pipeline does not:
+Shards are plain WebDataset tars (``webdataset.WebDataset`` reads them as they are). They are
+read here by a small ustar reader (``tarfile`` for archives it does not handle), with two things
+kept exact that a generic pipeline does not:
 
 * **Integrity.** ``manifest.json`` records every shard's sample count. A tar cut at a member
   boundary reads without any tar error, so each shard is checked against its count; a sample
@@ -12,10 +13,10 @@ them here with ``tarfile`` keeps two things exact that a generic pipeline does n
 * **Division between DDP ranks x loader workers ("readers").** Evaluation must see every
   sample exactly once whatever the shard sizes: every reader scans all shards of the split and
   keeps the samples whose running index falls in its slot (``index % readers == reader``).
-  Scanning a tar is cheap next to decoding (about 1,400 vs 250 samples/s here), and only the
-  kept samples are decoded. Training must give every rank the same number of batches (an
-  uneven rank blocks DDP's all-reduce forever) and distinct data: each epoch all readers permute
-  the shards the same way (seeded by the epoch) and deal them round-robin, so readers own
+  Scanning a tar costs a tenth of decoding a sample, and only the kept samples are decoded.
+  Training must give every rank the same number of batches (an uneven rank blocks DDP's
+  all-reduce forever) and distinct data: each epoch all readers permute the shards the same
+  way (seeded by the epoch) and deal them round-robin, so readers own
   disjoint shards and a reader's shards change from epoch to epoch; with fewer shards than
   readers, samples are dealt instead. Each reader cycles through its part endlessly and the
   stream cuts a fixed number of batches per epoch (:class:`cadrecon.data.datamodule.TrainStream`).
@@ -322,7 +323,8 @@ def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -
         frames = list(range(n_frames)) if frames is None else sorted(frames)
         if frames and not 0 <= frames[0] <= frames[-1] < n_frames:
             raise ShardError(f"sample {where}: frames {frames} asked of {n_frames}")
-        images = np.stack([_decode_png(raw[f"{i:03d}.png"]) for i in frames])  # (len(frames), H, W, 3)
+        decoded = [_decode_png(raw[f"{i:03d}.png"]) for i in frames]
+        images = np.stack(decoded) if decoded else np.empty((0, 0, 0, 3), np.uint8)  # (len(frames), H, W, 3)
         arrays = {name: np.load(io.BytesIO(raw[name]), allow_pickle=False) for name in ARRAY_MEMBERS}
         meta = json.loads(raw["meta.json"])
     except ShardError:
@@ -334,9 +336,10 @@ def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -
     if arrays["intrinsics.npy"].shape != (n_frames, 3, 3) or arrays["extrinsics.npy"].shape != (n_frames, 3, 4):
         raise ShardError(f"sample {where}: cameras {arrays['intrinsics.npy'].shape}, "
                          f"{arrays['extrinsics.npy'].shape} for {n_frames} frames")
-    return ModelSample(id=meta.get("id", raw["__key__"]), frames=frames, images=images,
+    return ModelSample(id=meta.get("id", raw["__key__"]), images=images,
                        intrinsics=arrays["intrinsics.npy"], extrinsics=arrays["extrinsics.npy"],
-                       cad=arrays["cad.npy"].astype(np.int64), points=arrays["points.npy"], meta=meta)
+                       cad=arrays["cad.npy"].astype(np.int64), points=arrays["points.npy"], meta=meta,
+                       frames=frames)
 
 
 def read_shard(shards: SplitShards, index: int, lenient: bool, skipped: Optional[SkippedShards],
