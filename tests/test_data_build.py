@@ -276,6 +276,13 @@ def test_parts_merge_into_the_unparted_build(egl_build: Path, tmp_path: Path) ->
     shutil.copytree(first, tmp_path / "part0-again")
     with pytest.raises(BuildError, match="part 0 twice"):
         merge_manifests([first, tmp_path / "part0-again", second], tmp_path / "again")
+    # Parts of a SLURM array writing into one shared folder: merged in place, by the command line.
+    shutil.copytree(second, first, dirs_exist_ok=True)
+    from cadrecon.cli import run_group
+
+    run_group("data", ["merge", str(first)])
+    in_place = json.loads((first / "manifest.json").read_text())
+    assert in_place["shards"] == clean["shards"] and in_place["models"] == clean["models"]
 
 
 class FlakySource(DeepCADSource):
