@@ -126,23 +126,28 @@ def test_programs_and_points_match_deepcad(egl_build: Path) -> None:
         assert chamfer_distance(load_npy(members["points.npy"]), reference_points) < 1e-3
 
 
-def assert_points_inside_silhouettes(samples: dict[str, dict[str, bytes]], views: int, size: int) -> None:
-    """GT points projected with the stored K[R|t] land on the object's pixels (1 px tolerance) in
-    every view: surface points are inside the silhouette whatever occludes them."""
+def fractions_inside(samples: dict[str, dict[str, bytes]], views: int, size: int) -> dict[tuple[str, int], float]:
+    """(key, view) -> share of the GT points that, projected with the stored K[R|t], land on the
+    object's pixels (1 px tolerance). Surface points are inside the silhouette whatever occludes
+    them, so the share is 1 up to how far the sampled surface is from the rendered one."""
     from cadrecon.render.cameras import project_points
 
-    structure = np.ones((3, 3), dtype=bool)
+    fractions = {}
     for key, members in samples.items():
         points = load_npy(members["points.npy"]).astype(np.float64)
         pixels, depth = project_points(points, load_npy(members["intrinsics.npy"]), load_npy(members["extrinsics.npy"]))
         assert (depth > 0).all()
         for view in range(views):
-            mask = binary_dilation(foreground(members[f"{view:03d}.png"]), structure)
+            mask = binary_dilation(foreground(members[f"{view:03d}.png"]), np.ones((3, 3), dtype=bool))
             u, v = np.round(pixels[view]).astype(int).T  # integer pixel coordinates are pixel centres
             inside = (u >= 0) & (u < size) & (v >= 0) & (v < size)
-            hit = np.zeros(len(points), dtype=bool)
-            hit[inside] = mask[v[inside], u[inside]]
-            assert hit.mean() >= 0.995, f"{key} view {view}: {hit.mean():.4f} of the points inside the silhouette"
+            fractions[key, view] = float(mask[v[inside], u[inside]].sum() / len(points))
+    return fractions
+
+
+def assert_points_inside_silhouettes(samples: dict[str, dict[str, bytes]], views: int, size: int) -> None:
+    for (key, view), fraction in fractions_inside(samples, views, size).items():
+        assert fraction >= 0.995, f"{key} view {view}: {fraction:.4f} of the points inside the silhouette"
 
 
 def test_gt_points_project_inside_every_silhouette(egl_build: Path) -> None:
@@ -165,6 +170,29 @@ def test_synth_build_uses_the_generator_and_the_vector_solid(tmp_path: Path) -> 
         assert meta["gt_solid"] == "quantized" and meta["source_info"]["index"] == index
         assert meta["split"] == hash_split(program.id)
     assert_points_inside_silhouettes(samples, settings.views, settings.size)
+
+
+class OneSynthModel(SynthSource):
+    """Synthetic program 9 of seed 1 alone: a base body with holes seen through along the orbit."""
+
+    def models(self):
+        refs, rejections = super().models()
+        return [r for r in refs if r.ref == 9], rejections
+
+
+@pytest.mark.slow
+def test_gt_points_on_the_exact_surface_stay_inside_silhouettes_at_224(tmp_path: Path) -> None:
+    """At the benchmark's 224 px, the protocol's facets (DeepCAD's GT) leave a hole's points up
+    to ~2 px inside the hole in views through it; points of the exact surface never leave."""
+    settings = BuildSettings(views=36, size=224, seed=1)
+    build_shards(OneSynthModel(10, seed=1), tmp_path / "protocol", settings, workers=1, progress=False)
+    build_shards(OneSynthModel(10, seed=1), tmp_path / "fine",
+                 dataclasses.replace(settings, points_tessellation="fine"), workers=1, progress=False)
+    protocol = fractions_inside(read_samples(tmp_path / "protocol"), 36, 224).values()
+    assert min(protocol) < 0.995  # why "fine" exists: see BuildSettings.points_tessellation
+    assert_points_inside_silhouettes(read_samples(tmp_path / "fine"), 36, 224)
+    meta = json.loads(next(iter(read_samples(tmp_path / "fine").values()))["meta.json"])
+    assert meta["points"]["tessellation"] == "fine"
 
 
 def test_command_line_options_are_checked() -> None:

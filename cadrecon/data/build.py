@@ -5,9 +5,10 @@ DeepCAD's limits are rejected), its solid (one or more BRepCheck-valid solids fr
 wires, as DeepCAD's data has multi-body models), a render mesh fine enough for the image size
 (:func:`render_tessellation`), a hand-held orbit of ``views`` frames seeded by the build seed and
 the id, the renders (each worker owns its renderer and GL context), and ``N_POINTS_GT`` surface
-samples of the source's solid on the evaluation protocol's tessellation (DeepCAD's ``json2pc``),
-seeded the same way. A model that fails (kernel error, timeout, crash, render failure) is
-recorded with its reason and skipped; the build goes on.
+samples of the source's solid on the evaluation protocol's tessellation (DeepCAD's ``json2pc``;
+``points_tessellation="fine"`` for the exact surface), seeded the same way. A model that fails
+(kernel error, timeout, crash, render failure) is recorded with its reason and skipped; the
+build goes on.
 
 Shards and resuming. The plan is a pure function of the source's model list and the shard
 size: per split, models sorted by id, model i in shard ``{split}-{i // shard_size:06d}.tar``.
@@ -92,6 +93,12 @@ class BuildSettings:
     shard_size: int = 256  # models planned per shard (written ones: fewer where some fail)
     seed: int = 0
     points: int = N_POINTS_GT
+    # What the GT points sample: "protocol", the evaluation protocol's coarse tessellation, as
+    # DeepCAD's json2pc (so a perfect prediction, sampled the same way, has only sampling noise);
+    # or "fine", the exact surface within 1e-3 relative deflection. The protocol's facets cut
+    # inside concave surfaces by up to ~3% of their radius, so seen through a hole some of its
+    # points fall a pixel or two off the silhouette at 224 px (tests/test_data_build.py).
+    points_tessellation: str = "protocol"
     png_compression: int = 6  # zlib level of the PNG frames (0-9)
 
     def __post_init__(self) -> None:
@@ -100,6 +107,8 @@ class BuildSettings:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.views > 1000:
             raise ValueError(f"views must be <= 1000 (frames are named 000.png ... 999.png), got {self.views}")
+        if self.points_tessellation not in ("protocol", "fine"):
+            raise ValueError(f"points_tessellation must be 'protocol' or 'fine', got {self.points_tessellation!r}")
         if not 0 <= self.png_compression <= 9:
             raise ValueError(f"png_compression must be in 0..9, got {self.png_compression}")
 
@@ -237,7 +246,7 @@ class SampleJob:
 
     def _run(self, ref: ModelRef, stages: List[str]) -> ModelOutcome:
         from cadrecon.cad.kernel import build_solid
-        from cadrecon.cad.mesh import PROTOCOL_TESSELLATION, sample_surface, tessellate
+        from cadrecon.cad.mesh import FINE_TESSELLATION, PROTOCOL_TESSELLATION, sample_surface, tessellate
         from cadrecon.render import HandheldOrbit
 
         settings = self.settings
@@ -273,7 +282,9 @@ class SampleJob:
 
         stages.append("points")
         points_seed = model_seed(settings.seed, ref.id, "points")
-        points = sample_surface(built.shape, settings.points, points_seed, PROTOCOL_TESSELLATION)
+        points = sample_surface(built.shape, settings.points, points_seed,
+                                PROTOCOL_TESSELLATION if settings.points_tessellation == "protocol"
+                                else FINE_TESSELLATION)
 
         meta = {
             "id": ref.id,
@@ -287,7 +298,7 @@ class SampleJob:
             "n_solids": built.n_solids,
             "mesh": {"faces": int(len(mesh.faces)), "linear_deflection": tessellation.linear_deflection,
                      "angular_deflection": tessellation.angular_deflection},
-            "points": {"count": settings.points, "tessellation": "protocol"},
+            "points": {"count": settings.points, "tessellation": settings.points_tessellation},
             "seeds": {"build": settings.seed, "trajectory": trajectory_seed, "points": points_seed},
             "trajectory": trajectory.to_dict(),
         }

@@ -12,7 +12,8 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
           root: Optional[str] = None, split_file: Optional[str] = None, seed: int = 0, views: int = 36,
           size: int = 224, renderer: str = "egl", shard_size: int = 256, workers: int = 2,
           timeout: float = 120.0, parts: int = 1, part: int = 0, png_compression: int = 6,
-          split_fractions: Optional[List[float]] = None, progress: bool = True) -> Dict[str, Any]:
+          split_fractions: Optional[List[float]] = None, points_tessellation: str = "protocol",
+          progress: bool = True) -> Dict[str, Any]:
     """Benchmark shards of a source -> OUT/{split}-{index:06d}.tar + OUT/manifest.json.
 
     Every model gets VIEWS renders at SIZE x SIZE along a hand-held orbit, its program and 8096
@@ -44,7 +45,7 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
     else:
         raise ValueError(f"unknown source {source!r}; known: {', '.join(SOURCE_NAMES)}")
     settings = BuildSettings(views=views, size=size, renderer=renderer, shard_size=shard_size, seed=seed,
-                             png_compression=png_compression)
+                             points_tessellation=points_tessellation, png_compression=png_compression)
     return build_shards(model_source, out, settings, workers=workers, timeout_s=timeout, parts=parts,
                         part=part, progress=progress)
 
@@ -88,6 +89,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per model (default: %(default)s)")
     parser.add_argument("--parts", type=int, default=1, help="split the build into this many parts (default: 1)")
     parser.add_argument("--part", type=int, default=0, help="the part to build, 0..PARTS-1 (default: 0)")
+    parser.add_argument("--points-tessellation", dest="points_tessellation", default="protocol",
+                        choices=("protocol", "fine"),
+                        help="GT points on DeepCAD's evaluation tessellation, or on the exact surface "
+                             "(default: %(default)s)")
     parser.add_argument("--png-compression", dest="png_compression", type=int, default=6,
                         help="zlib level of the PNG frames, 0-9 (default: %(default)s)")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
