@@ -145,9 +145,9 @@ def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: Opti
     """(K, S, S, 3) uint8 views -> the decoded program (N, 17) and the aggregator's view weights (K,)."""
     import torch
 
-    from cadrecon.data.batch import resize_views
+    from cadrecon.data.batch import images_to_float, resize_views
 
-    pixels, K = resize_views(images, intrinsics, images.shape[1])  # (K, 3, S, S), (K, 3, 3)
+    pixels, K = resize_views(images, intrinsics, images.shape[1])  # (K, S, S, 3) uint8, (K, 3, 3)
     views = len(images)
     if use_cameras:
         E = torch.from_numpy(np.asarray(extrinsics, dtype=np.float32))
@@ -155,13 +155,14 @@ def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: Opti
         E = torch.eye(3, 4).expand(views, 3, 4)
     device = model.device
     batch = {
-        "images": pixels[None].to(device).float().div_(255.0),  # (1, K, 3, S, S) uint8 -> [0, 1]
+        "images": pixels[None].to(device),  # (1, K, S, S, 3) uint8; made float (1, K, 3, S, S) below
         "view_mask": torch.ones(1, views, dtype=torch.bool, device=device),
         "has_camera": torch.full((1, views), use_cameras, dtype=torch.bool, device=device),
         "intrinsics": K[None].to(device),
         "extrinsics": E[None].to(device),
         "view_index": torch.arange(views, device=device)[None],
     }
+    batch = images_to_float(batch)
     with torch.inference_mode():
         out = model.module(batch)
     program = np.asarray(model.module.decode(out)[0], dtype=np.int64)
