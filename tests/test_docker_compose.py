@@ -147,8 +147,9 @@ def test_sweep_and_report_commands_parse(compose, monkeypatch):
     example = header_example("train")
     assert example[0] == "sweep" and repo_path(example[1]).is_file()
     sweep_command.main(example[1:])
-    ablation, sweep_out = calls["sweep"][:2]
-    assert sweep_out == dirs[0] and repo_path(ablation).parent == ROOT / "ablations"
+    ablations, sweep_out = calls["sweep"][:2]
+    assert sweep_out == dirs[0] and ablations
+    assert all(repo_path(path).parent == ROOT / "ablations" for path in ablations)
 
 
 @pytest.mark.slow
