@@ -15,6 +15,8 @@ import importlib
 import sys
 from typing import Dict, List, Optional
 
+from cadrecon.logs import log_to_stderr
+
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 # group -> (module exposing register(subparsers), one-line summary)
@@ -64,6 +66,7 @@ def main(argv: Optional[List[str]] = None) -> None:
         print(_usage())
         return
     command, rest = argv[0], argv[1:]
+    log_to_stderr()
     if command in LIGHTNING_COMMANDS:
         from cadrecon.train import run_lightning_cli
 

@@ -24,6 +24,7 @@ import numpy as np
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
+SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
 REPORTED = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio")
 
 log = logging.getLogger("cadrecon.quickstart")
@@ -105,7 +106,7 @@ def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> List[Any]:
     return items
 
 
-def quickstart(out: str = "runs/quickstart", models: int = 600, seed: int = 0, config: Optional[str] = None,
+def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: Optional[str] = None,
                workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6) -> Dict[str, Any]:
     """Run the five steps; returns the content of ``metrics.json``."""
     from cadrecon.cli import run_group
@@ -122,6 +123,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 600, seed: int = 0, c
     _step(1, 5, f"synthesizing {models} programs and rendering 36 posed views each -> {shards}")
     run_group("data", ["build", "--source", "synth", "-n", str(models), "--seed", str(seed),
                        "--preset", "quickstart", "--views", "36", "--size", "112",
+                       # a test split of ~150 models: the margin over the baseline is then not noise
+                       "--split-fractions", *map(str, SPLIT_FRACTIONS),
                        "--workers", str(workers), "-o", str(shards)])
 
     _step(2, 5, f"training {config_path.name} -> {train_dir}")
@@ -174,11 +177,10 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser = argparse.ArgumentParser(prog="cadrecon quickstart", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="runs/quickstart", help="output folder (default: runs/quickstart)")
-    parser.add_argument("--models", type=int, default=600, help="synthetic models to build")
+    parser.add_argument("--models", type=int, default=1000, help="synthetic models to build")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--config", default=None, help=f"training config (default: {DEFAULT_CONFIG})")
     parser.add_argument("--workers", type=int, default=2, help="processes for building and scoring solids")
     parser.add_argument("--max-steps", type=int, default=None, help="override the config's training steps")
     options = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     quickstart(options.out, options.models, options.seed, options.config, options.workers, options.max_steps)

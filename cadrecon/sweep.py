@@ -721,7 +721,6 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--config", action="append", default=[], metavar="FILE",
                         help="extra config applied after the base, before the variant (repeatable)")
     options = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         summary = sweep(options.ablations, options.out, options.scale, options.only, options.launcher,
                         options.shards, options.config)

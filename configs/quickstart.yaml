@@ -7,7 +7,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1500
+  max_steps: 1200
   max_epochs: -1
   val_check_interval: 1.0
   check_val_every_n_epoch: 5
@@ -49,7 +49,9 @@ model:
     dim_feedforward: 256
     dropout: 0.0
   losses:
-    - {name: cad, weight: 1.0, init_args: {args_weight: 2.0}}
+    # Gaussian targets (sigma 1 code) for the ordinal arguments: a toy model trained for minutes
+    # learns where codes are close; configs/full.yaml keeps the paper's one-hot cross-entropy
+    - {name: cad, weight: 1.0, init_args: {args_weight: 2.0, args_sigma: 1.0}}
     - {name: camera, weight: 1.0}
   lr: 0.001
   scheduler: cosine

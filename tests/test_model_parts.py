@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
-from cadrecon.cad.constants import ARGS_DIM, CMD_ARGS_MASK, EOS_IDX, EOS_VEC, MAX_TOTAL_LEN
+from cadrecon.cad.constants import ARG_NAMES, ARGS_DIM, CMD_ARGS_MASK, EOS_IDX, EOS_VEC, EXT_IDX, MAX_TOTAL_LEN
 from cadrecon.cad.constrained import check_program, constrained_decode
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
@@ -208,6 +208,29 @@ def test_cad_loss_ignores_what_the_target_does_not_define(deepcad_fixtures: Path
     torch.testing.assert_close(loss(changed_cmd, changed_args, cad)["total"], base)
     changed_args[0, 1, 0, cad[0, 1, 1]] += 1.0  # the target code of the line's x
     assert not torch.isclose(loss(command_logits, changed_args, cad)["total"], base)
+
+
+def test_gaussian_argument_targets_grade_near_misses(deepcad_fixtures: Path) -> None:
+    cad = reference_batch(deepcad_fixtures, ["00000061"])
+    torch.manual_seed(0)
+    command_logits, args_logits = torch.randn(1, 60, 6), torch.randn(1, 60, 16, ARGS_DIM)
+    exact = CADLoss()(command_logits, args_logits, cad)["args"]
+    torch.testing.assert_close(CADLoss(args_sigma=1e-3)(command_logits, args_logits, cad)["args"], exact)
+
+    def with_peak(row: int, arg: int, code: int) -> Tensor:
+        logits = args_logits.clone()
+        logits[0, row, arg, code] += 20.0
+        return CADLoss(args_sigma=1.5)(command_logits, logits, cad)["args"]
+
+    x = int(cad[0, 1, 1])  # row 1 is a Line; its x is ordinal: one code off costs less than ten
+    assert with_peak(1, 0, x) < with_peak(1, 0, x + 1) < with_peak(1, 0, x + 10)
+    ext = int(np.flatnonzero(cad[0, :, 0].numpy() == EXT_IDX)[0])
+    b = int(cad[0, ext, 1 + ARG_NAMES.index("b")])  # the boolean is categorical: every wrong code costs alike
+    wrong = [with_peak(ext, ARG_NAMES.index("b"), (b + k) % 4) for k in (1, 2, 3)]
+    assert with_peak(ext, ARG_NAMES.index("b"), b) < wrong[0]
+    torch.testing.assert_close(wrong[0], wrong[1])
+    with pytest.raises(ValueError, match="args_sigma"):
+        CADLoss(args_sigma=-1.0)
 
 
 def test_loss_set_weights_and_switches_heads(deepcad_fixtures: Path) -> None:

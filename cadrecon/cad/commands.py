@@ -15,8 +15,8 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from cadrecon.cad.deepcad_io import deepcad_id, id_file_name, read_cad_json, read_cad_vec
-from cadrecon.cad.errors import CadError, MalformedSource
+from cadrecon.cad.deepcad_io import VECTOR_SUFFIXES, deepcad_id, id_file_name, read_cad_json, read_vector_file
+from cadrecon.cad.errors import CadError
 from cadrecon.cad.geometry import ProgramGeom
 from cadrecon.cad.sequence import CADSequence
 
@@ -24,7 +24,6 @@ REPORT_NAME = "report.json"
 SYNTH_SUMMARY_NAME = "synth.json"
 # Files cadrecon writes beside programs; ``stats`` does not read them as programs in a folder.
 _NOT_PROGRAMS = (REPORT_NAME, SYNTH_SUMMARY_NAME, "manifest.json")
-VECTOR_SUFFIXES = (".npy", ".h5")
 BUILD_SUFFIXES = (".json",) + VECTOR_SUFFIXES
 POINTS_SUFFIX = "_points.ply"  # surface samples: DeepCAD's point-cloud PLY (float32 vertices)
 
@@ -111,19 +110,9 @@ def vectorize(src: List[str], out: str) -> Report:
 def read_program(path: str) -> ProgramGeom:
     """A build source as geometry: json (normalized, unquantized, DeepCAD's json2pc path) or a
     vector (.npy, or a cad_vec .h5; DeepCAD's vec2CADsolid path)."""
-    suffix = Path(path).suffix.lower()
-    if suffix == ".json":
+    if Path(path).suffix.lower() == ".json":
         return read_cad_json(path).normalized().to_geometry()
-    if suffix == ".h5":
-        vec = read_cad_vec(path)
-    elif suffix == ".npy":
-        try:
-            vec = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise MalformedSource(f"cannot read as .npy: {exc}", source=path) from exc
-    else:
-        raise MalformedSource(f"unknown source type {suffix!r} (expected {', '.join(BUILD_SUFFIXES)})", source=path)
-    return CADSequence.from_vector(vec, source=path).to_geometry()
+    return CADSequence.from_vector(read_vector_file(path), source=path).to_geometry()
 
 
 def export_formats(text: str) -> Tuple[str, ...]:

@@ -108,6 +108,24 @@ def read_cad_vec(path: PathLike) -> np.ndarray:
         return _read_int_dataset(fp, "vec", str(path))
 
 
+VECTOR_SUFFIXES = (".npy", ".h5")
+
+
+def read_vector_file(path: PathLike) -> np.ndarray:
+    """The (N, 17) program of a ``.npy`` file or a DeepCAD ``cad_vec`` ``.h5``; MalformedSource
+    naming the file otherwise."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".h5":
+        return read_cad_vec(path)
+    if suffix == ".npy":
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise MalformedSource(f"cannot read as .npy: {exc}", source=str(path)) from exc
+    raise MalformedSource(f"unknown program file type {suffix!r} (expected .json, {' or '.join(VECTOR_SUFFIXES)})",
+                          source=str(path))
+
+
 def write_cad_vec(path: PathLike, vec: np.ndarray) -> None:
     """Write as json2vec does: dataset ``"vec"``, int64, unpadded; parent folders are created."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)

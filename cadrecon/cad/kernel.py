@@ -239,6 +239,15 @@ _BOOLEANS = {
 }
 
 
+def apply_boolean(operation: int, body: TopoDS_Shape, tool: TopoDS_Shape, where: str) -> TopoDS_Shape:
+    """``body`` combined with ``tool`` by DeepCAD's boolean of ``operation`` (a new body is a
+    fuse, as in ``create_CAD``); KernelError naming ``where`` when OCCT fails."""
+    if operation not in _BOOLEANS:
+        raise KernelError(f"{where}: unknown operation {operation}")
+    boolean = _BOOLEANS[operation]
+    return _shape(f"{where}: {C.EXTRUDE_OPERATIONS[operation]} boolean", lambda: boolean(body, tool).Shape())
+
+
 def count_solids(shape: TopoDS_Shape) -> int:
     explorer = TopExp_Explorer(shape, TopAbs_SOLID)
     count = 0
@@ -281,12 +290,7 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
             problems.append(f"{where}: open wire in loop(s) {extrusion.open_loops}")
             if strict:
                 raise InvalidSolidError(problems[0])
-        if body is None:
-            body = extrusion.solid
-        else:
-            boolean, base, tool = _BOOLEANS[extrude.operation], body, extrusion.solid
-            body = _shape(f"{where}: {C.EXTRUDE_OPERATIONS[extrude.operation]} boolean",
-                          lambda: boolean(base, tool).Shape())
+        body = extrusion.solid if body is None else apply_boolean(extrude.operation, body, extrusion.solid, where)
     assert body is not None
     n_solids = count_solids(body)
     valid = is_valid(body)

@@ -17,7 +17,7 @@ import numpy as np
 
 from cadrecon.cad.constants import (ALL_COMMANDS, ARC_IDX, CIRCLE_IDX, EOS_IDX, EXT_IDX, EXTENT_TYPE,
                                     EXTRUDE_OPERATIONS, LINE_IDX, MAX_TOTAL_LEN, SOL_IDX)
-from cadrecon.cad.errors import CadError, MalformedSource
+from cadrecon.cad.errors import CadError
 from cadrecon.cad.sequence import CADSequence
 
 CURVE_NAMES = {LINE_IDX: "Line", ARC_IDX: "Arc", CIRCLE_IDX: "Circle"}
@@ -127,19 +127,11 @@ PathLike = Union[str, os.PathLike]
 def read_vector(path: PathLike) -> np.ndarray:
     """The program of one file: ``.npy`` (an (N, 17) array), ``.h5`` (DeepCAD ``cad_vec``) or
     ``.json`` (DeepCAD ``cad_json``, vectorized as json2vec does). CadError otherwise."""
-    from cadrecon.cad.deepcad_io import read_cad_json, read_cad_vec
+    from cadrecon.cad.deepcad_io import read_cad_json, read_vector_file
 
-    suffix = Path(path).suffix.lower()
-    if suffix == ".json":
+    if Path(path).suffix.lower() == ".json":
         return read_cad_json(path).normalized().quantized().to_vector()
-    if suffix == ".h5":
-        return read_cad_vec(path)
-    if suffix == ".npy":
-        try:
-            return np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise MalformedSource(f"cannot read as .npy: {exc}", source=str(path)) from exc
-    raise MalformedSource(f"unknown program file type {suffix!r} (expected .npy, .h5 or .json)", source=str(path))
+    return read_vector_file(path)
 
 
 def read_vectors(paths: Iterable[PathLike]) -> Tuple[List[np.ndarray], Dict[str, Dict[str, Optional[str]]]]:

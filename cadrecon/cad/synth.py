@@ -521,17 +521,18 @@ OUTLINES: Dict[str, Callable[[Box, float, np.random.Generator], Optional[Shape2D
 PRESETS: Dict[str, SynthConfig] = {
     # Rich: up to 6 steps, up to 4 holes, every outline, rotated planes.
     "default": SynthConfig(),
-    # Fewer and coarser choices for a model trained on a CPU in minutes: up to 3 steps, simple
-    # outlines, sizes on a 1/16 grid, mostly the three standard planes.
+    # What a toy model trained on one CPU for minutes can learn to see at 112 px: one or two
+    # steps (a base body and one join or cut), up to two holes, outlines whose curve counts differ
+    # visibly, the three standard planes (a rotated plane's 8-bit angles are the hardest
+    # parameters), sizes on a 1/16 grid.
     "quickstart": SynthConfig(
-        n_extrusions=(1, 3), holes=(0, 2), max_curves_per_loop=8,
-        outer_shapes=_weights(rectangle=0.35, circle=0.25, rounded_rectangle=0.1, slot=0.1, l_shape=0.1,
-                              polygon=0.1)(),
-        feature_shapes=_weights(circle=0.6, rectangle=0.25, slot=0.15)(),
-        fillet_prob=0.15,
-        booleans=_weights(join=0.45, cut=0.45, intersect=0.05, new_body=0.05)(),
-        extents=_weights(one_side=0.85, symmetric=0.1, two_sides=0.05)(),
-        planes=_weights(top=0.5, front=0.2, right=0.15, left=0.05, rotated=0.1)(),
+        n_extrusions=(1, 2), holes=(0, 2), max_curves_per_loop=8,
+        outer_shapes=_weights(rectangle=0.4, circle=0.3, rounded_rectangle=0.1, slot=0.1, l_shape=0.1)(),
+        feature_shapes=_weights(circle=0.65, rectangle=0.35)(),
+        fillet_prob=0.1,
+        booleans=_weights(join=0.5, cut=0.5)(),
+        extents=_weights(one_side=0.9, symmetric=0.1)(),
+        planes=_weights(top=0.6, front=0.2, right=0.2)(),
         thickness=(0.1, 1.0), snap=8),
 }
 
@@ -1479,14 +1480,6 @@ def _bounding_box(shape) -> np.ndarray:
     return np.array(box.Get()).reshape(2, 3)
 
 
-def _booleans() -> Dict[int, Callable]:
-    """DeepCAD's boolean of each operation, as :func:`cadrecon.cad.kernel.build_solid` applies it
-    (``tests/test_cad_synth.py`` checks that the incremental body equals the kernel's)."""
-    from OCP.BRepAlgoAPI import BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse
-
-    return {NEW_BODY: BRepAlgoAPI_Fuse, JOIN: BRepAlgoAPI_Fuse, CUT: BRepAlgoAPI_Cut, INTERSECT: BRepAlgoAPI_Common}
-
-
 def check_program(vec: np.ndarray) -> ProgramCheck:
     """Decode ``vec`` and require what a synthetic program promises, else ProgramRejected.
 
@@ -1506,7 +1499,7 @@ def check_program(vec: np.ndarray) -> ProgramCheck:
     rebuild of every prefix.
     """
     from cadrecon.cad.constants import EXTRUDE_OPERATIONS
-    from cadrecon.cad.kernel import KernelError, build_solid, count_solids, is_valid, occt_call, shape_volume
+    from cadrecon.cad.kernel import KernelError, apply_boolean, build_solid, count_solids, is_valid, shape_volume
 
     sequence = CADSequence.from_vector(vec)
     if not np.array_equal(sequence.to_vector(), vec):
@@ -1516,7 +1509,6 @@ def check_program(vec: np.ndarray) -> ProgramCheck:
             if (isinstance(curve, Line) and np.array_equal(curve.start, curve.end)) or \
                     (isinstance(curve, Arc) and curve.degenerate):
                 raise ProgramRejected(f"extrusion {k}: a {type(curve).__name__} of zero length after quantization")
-    booleans = _booleans()
     volumes: List[float] = []
     body = None
     for k, extrusion in enumerate(sequence.to_geometry()):
@@ -1525,8 +1517,7 @@ def check_program(vec: np.ndarray) -> ProgramCheck:
             tool = build_solid([extrusion])
             if not tool.ok:
                 raise ProgramRejected(f"{where}: {tool.reason}")
-            body = tool.shape if body is None else occt_call(
-                f"{where} boolean", lambda: booleans[extrusion.operation](body, tool.shape).Shape())
+            body = tool.shape if body is None else apply_boolean(extrusion.operation, body, tool.shape, where)
         except KernelError as error:
             raise ProgramRejected(f"{where}: {error.reason}") from error
         n_solids = count_solids(body)

@@ -137,7 +137,6 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--gallery-variant", default=None, metavar="NAME",
                         help="whose predictions (default: the first table's gallery variant)")
     options = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if options.gallery < 0:
         parser.error(f"--gallery must be >= 0, got {options.gallery}")
     try:

@@ -24,11 +24,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from cadrecon.cad.constants import CMD_ARGS_MASK, EOS_IDX
+from cadrecon.cad.constants import ARG_NAMES, ARGS_DIM, CMD_ARGS_MASK, EOS_IDX
 from cadrecon.models.camera import normalized_focal
 from cadrecon.registry import Registry
 
 LOSSES: Registry[nn.Module] = Registry("loss")
+# Arguments whose codes are categories, not quantized magnitudes: no neighbourhood between codes.
+CATEGORICAL_ARGS = ("f", "b", "u")
 
 
 def program_positions(commands: Tensor) -> Tensor:
@@ -53,25 +55,51 @@ class CADLoss(nn.Module):
       the mean over positions that use any (SOL/EOS rows have none), pooled over the batch; an
       Ext row (11 args) then weighs as much as a Line row (2);
     * ``"pooled"`` (DeepCAD's ``loss.py``): the mean over all used arguments of the batch.
+
+    ``args_sigma`` > 0 replaces the one-hot target of every ordinal argument (coordinates, angles,
+    sizes, extents) by a Gaussian over the codes around it, with that standard deviation in codes,
+    so a near miss costs less than a far one, as ACC_param's tolerance of 3 codes counts it; the
+    categorical ones (the arc flag, the boolean, the extent type) keep their one-hot target.
+    0 (the default) is the paper's cross-entropy.
     """
 
-    def __init__(self, args_weight: float = 2.0, args_reduction: Literal["per_command", "pooled"] = "per_command"
-                 ) -> None:
+    def __init__(self, args_weight: float = 2.0, args_reduction: Literal["per_command", "pooled"] = "per_command",
+                 args_sigma: float = 0.0) -> None:
         super().__init__()
         if args_reduction not in ("per_command", "pooled"):
             raise ValueError(f"args_reduction must be 'per_command' or 'pooled', got {args_reduction!r}")
+        if not args_sigma >= 0:
+            raise ValueError(f"args_sigma must be >= 0, got {args_sigma!r}")
         self.args_weight = args_weight
         self.args_reduction = args_reduction
+        self.args_sigma = float(args_sigma)
         self.register_buffer("cmd_args_mask", torch.as_tensor(CMD_ARGS_MASK, dtype=torch.bool), persistent=False)
+        ordinal = torch.tensor([name not in CATEGORICAL_ARGS for name in ARG_NAMES])
+        self.register_buffer("ordinal_args", ordinal, persistent=False)
+
+    def _args_ce(self, args_logits: Tensor, args: Tensor, used: Tensor) -> Tensor:
+        """(B, L, 16) cross-entropy of every used argument against its target (0 elsewhere)."""
+        targets = args.clamp(min=0)  # unused targets are -1: any valid class, the mask drops them
+        if self.args_sigma == 0:
+            ce = F.cross_entropy(args_logits.flatten(0, 2).float(), targets.flatten(), reduction="none")
+            return ce.view_as(used) * used
+        log_p = F.log_softmax(args_logits[used].float(), dim=-1)  # (M, 256), used elements only
+        target = targets[used]
+        codes = torch.arange(ARGS_DIM, device=args.device)
+        soft = torch.exp(-0.5 * ((codes[None] - target[:, None]) / self.args_sigma) ** 2)
+        one_hot = F.one_hot(target, ARGS_DIM).to(soft.dtype)
+        ordinal = self.ordinal_args.expand_as(used)[used]
+        soft = torch.where(ordinal[:, None], soft / soft.sum(-1, keepdim=True), one_hot)
+        ce = torch.zeros(used.shape, dtype=log_p.dtype, device=log_p.device)
+        ce[used] = -(soft * log_p).sum(-1)
+        return ce
 
     def forward(self, command_logits: Tensor, args_logits: Tensor, cad: Tensor) -> Dict[str, Tensor]:
         commands, args = cad[..., 0].long(), cad[..., 1:].long()  # (B, L), (B, L, 16)
         positions = program_positions(commands)
         command_loss = F.cross_entropy(command_logits[positions].float(), commands[positions])
         used = self.cmd_args_mask[commands] & positions[..., None]  # (B, L, 16)
-        # Unused targets are -1; clamp them to a valid class, the mask drops them.
-        ce = F.cross_entropy(args_logits.flatten(0, 2).float(), args.clamp(min=0).flatten(),
-                             reduction="none").view_as(used) * used
+        ce = self._args_ce(args_logits, args, used)
         if self.args_reduction == "pooled":
             args_loss = ce.sum() / used.sum().clamp(min=1)
         else:
