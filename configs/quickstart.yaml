@@ -58,6 +58,7 @@ model:
   warmup_steps: 50
   constrained_decoding: true
   beam_size: 4
+  choose_buildable: true  # test/predict: the beam's most probable program that is a valid solid
   eval_geometry: true
   eval_workers: 2
 data:

@@ -23,7 +23,9 @@ from cadrecon.cad.constants import (
 from cadrecon.cad.constrained import (
     argmax_decode,
     check_program,
+    constrained_candidates,
     constrained_decode,
+    most_buildable,
     truncate_at_eos,
 )
 
@@ -286,3 +288,25 @@ def test_random_logits_decode_and_build_or_fail_only_geometrically() -> None:
             outcomes["kernel_error"] += 1
     assert outcomes["built"] + outcomes["kernel_error"] == 8
     assert outcomes["argmax_not_a_program"] == 8
+
+
+def test_the_beam_offers_grammatical_candidates_best_first() -> None:
+    cmd, args = random_logits(3, scale=1.0)
+    candidates = constrained_candidates(cmd, args, beam_size=4)
+    assert 1 < len(candidates) <= 4
+    np.testing.assert_array_equal(candidates[0], constrained_decode(cmd, args, beam_size=4))
+    assert all(check_program(c) == [] for c in candidates)
+
+
+def test_the_kernel_picks_the_most_probable_valid_solid() -> None:
+    from cadrecon.cad.pool import WorkerPool
+
+    # grammatical, but its three end points are collinear: the kernel makes no solid of it
+    flat = program(SOL, row(LINE_IDX, x=64, y=128), row(LINE_IDX, x=192, y=128), row(LINE_IDX, x=128, y=128),
+                   ext(), EOS)
+    solid = program(SOL, *TRIANGLE, ext(), EOS)
+    assert check_program(flat) == [] == check_program(solid)
+    with WorkerPool(workers=1, timeout_s=30) as pool:
+        chosen = most_buildable([[flat, solid], [solid, flat], [flat]], pool)
+    for picked, expected in zip(chosen, [solid, solid, flat]):
+        np.testing.assert_array_equal(picked, expected)

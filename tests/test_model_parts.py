@@ -228,7 +228,7 @@ def test_gaussian_argument_targets_grade_near_misses(deepcad_fixtures: Path) -> 
     b = int(cad[0, ext, 1 + ARG_NAMES.index("b")])  # the boolean is categorical: every wrong code costs alike
     wrong = [with_peak(ext, ARG_NAMES.index("b"), (b + k) % 4) for k in (1, 2, 3)]
     assert with_peak(ext, ARG_NAMES.index("b"), b) < wrong[0]
-    torch.testing.assert_close(wrong[0], wrong[1])
+    assert float(wrong[0]) == pytest.approx(float(wrong[1]), rel=1e-3)  # up to the random logits it displaces
     with pytest.raises(ValueError, match="args_sigma"):
         CADLoss(args_sigma=-1.0)
 

@@ -197,7 +197,7 @@ def test_valid_prediction_writes_step_and_stl_that_reimport(tiny_checkpoint, hel
     from cadrecon.models.module import CadReconModule
     from cadrecon.reconstruct.outputs import program_geometry
 
-    monkeypatch.setattr(CadReconModule, "decode", lambda self, out: [held_out.program])
+    monkeypatch.setattr(CadReconModule, "decode", lambda self, out, **_: [held_out.program])
     out = tmp_path / "out"
     main(["--ckpt", str(tiny_checkpoint), "--images", *(str(held_out.folder / n) for n in held_out.names[:6]),
           "-o", str(out)])
@@ -224,7 +224,7 @@ def test_no_valid_solid_still_writes_program_preview_and_summary(tiny_checkpoint
 
     broken = held_out.program.copy()
     broken[broken[:, 0] == 5, 13] = 128  # every extent code 128: zero-length extrusions
-    monkeypatch.setattr(CadReconModule, "decode", lambda self, out: [broken])
+    monkeypatch.setattr(CadReconModule, "decode", lambda self, out, **_: [broken])
     out = tmp_path / "out"
     (out).mkdir()
     (out / "model.step").write_text("left by an earlier run")

@@ -427,6 +427,12 @@ def constrained_decode(command_logits: Any, args_logits: Any, beam_size: int = 8
     nothing. ``beam_size=1`` is greedy. Accepts numpy arrays or torch tensors (one sample; loop
     over a batch).
     """
+    return constrained_candidates(command_logits, args_logits, beam_size)[0]
+
+
+def constrained_candidates(command_logits: Any, args_logits: Any, beam_size: int = 8) -> List[np.ndarray]:
+    """The finished programs of the final beam, most probable first (the first is
+    :func:`constrained_decode`'s); each one satisfies the grammar. Up to ``beam_size`` of them."""
     cmd = _as_array(command_logits)
     args = _as_array(args_logits)
     if cmd.ndim != 2 or cmd.shape[1] != N_COMMANDS:
@@ -456,7 +462,32 @@ def constrained_decode(command_logits: Any, args_logits: Any, beam_size: int = 8
         beams = sorted(candidates, key=lambda b: -b.score)[:beam_size]
         if all(b.state.phase is Phase.FINISHED for b in beams):
             break
-    best = beams[0]
-    if best.state.phase is not Phase.FINISHED:  # rows_to_finish makes this unreachable
+    if any(b.state.phase is not Phase.FINISHED for b in beams):  # rows_to_finish makes this unreachable
         raise RuntimeError("constrained decoding ran out of rows; the grammar automaton is inconsistent")
-    return np.stack(best.rows)
+    return [np.stack(b.rows) for b in beams]
+
+
+def most_buildable(candidates: Sequence[Sequence[np.ndarray]], pool: Any) -> List[np.ndarray]:
+    """Per sample, the first of its candidate programs (most probable first) that the kernel
+    builds into one valid solid with closed wires; failing that the first that builds at all;
+    failing that the first.
+
+    The grammar guarantees a program the kernel can start on, not that its loops avoid each
+    other or that a cut leaves material; the kernel settles that. Every candidate is built once
+    in ``pool`` (a :class:`cadrecon.cad.pool.WorkerPool`), so one that hangs or crashes OCCT
+    costs its time slot only.
+    """
+    from cadrecon.cad.mesh import BuildJob
+    from cadrecon.cad.sequence import vector_geometry
+
+    tasks = [((i, k), np.asarray(vec)) for i, options in enumerate(candidates) for k, vec in enumerate(options)]
+    rank = {}  # (sample, candidate) -> 0 one valid solid, 1 builds; absent: does not build
+    for result in pool.imap_unordered(BuildJob(n_points=0, require_valid=False, convert=vector_geometry), tasks):
+        if result.ok:
+            built = result.value
+            rank[tasks[result.index][0]] = 0 if built.valid and built.n_solids == 1 and built.wires_closed else 1
+    chosen = []
+    for i, options in enumerate(candidates):
+        ranks = [rank.get((i, k), 2) for k in range(len(options))]
+        chosen.append(options[ranks.index(min(ranks))])
+    return chosen

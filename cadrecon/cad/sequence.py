@@ -167,3 +167,9 @@ class CADSequence:
     def to_geometry(self) -> ProgramGeom:
         """The executable geometry, as DeepCAD's ``create_CAD`` sees this sequence."""
         return [extrude.to_geometry() for extrude in self.extrudes]
+
+
+def vector_geometry(vec: np.ndarray) -> ProgramGeom:
+    """A quantized (N, 17) vector as kernel geometry (DeepCAD's ``vec2CADsolid`` path); module
+    level so worker processes can unpickle it as a build job's ``convert``."""
+    return CADSequence.from_vector(vec).to_geometry()

@@ -25,7 +25,7 @@ from typing import Callable, Iterable, Iterator, List, Optional, Sequence
 import numpy as np
 
 from cadrecon.cad.constants import N_POINTS_EVAL
-from cadrecon.cad.geometry import ProgramGeom
+from cadrecon.cad.sequence import vector_geometry
 
 
 @dataclass(frozen=True)
@@ -39,14 +39,6 @@ class ShapeScore:
     @property
     def invalid(self) -> bool:
         return self.chamfer is None
-
-
-def vector_geometry(vec: np.ndarray) -> ProgramGeom:
-    """A quantized (N, 17) vector as kernel geometry (DeepCAD's ``vec2CADsolid`` path); module
-    level so worker processes can unpickle it."""
-    from cadrecon.cad.sequence import CADSequence
-
-    return CADSequence.from_vector(vec).to_geometry()
 
 
 def gt_subsample_seed(seed: int, shape_id: str) -> int:

@@ -61,6 +61,9 @@ class CadReconModule(pl.LightningModule):
         scheduler: ``constant`` or ``cosine`` (with ``warmup_steps`` of linear warm-up).
         constrained_decoding: decode predictions with the grammar (else plain argmax).
         beam_size: beam width of the constrained decoder.
+        choose_buildable: at test and predict time, build the constrained beam's programs in the
+            kernel and keep the most probable one that is a valid solid (``most_buildable``);
+            costs up to ``beam_size`` kernel builds per sample. Validation keeps the plain beam.
         eval_geometry: compute Chamfer distance and invalid rate at test time (builds solids).
         eval_workers / eval_timeout_s / eval_seed: the solid-building pool and sampling seed.
     """
@@ -92,6 +95,7 @@ class CadReconModule(pl.LightningModule):
         warmup_steps: int = 0,
         constrained_decoding: bool = True,
         beam_size: int = 4,
+        choose_buildable: bool = False,
         eval_geometry: bool = True,
         eval_workers: int = 2,
         eval_timeout_s: float = 30.0,
@@ -132,6 +136,7 @@ class CadReconModule(pl.LightningModule):
             terms = [t for t in terms if t["name"] != "camera"]
         self.losses = LossSet(terms)
         self._init_metrics()
+        self._pool = None
 
     # ------------------------------------------------------------------ model
     def forward(self, batch: Mapping[str, Any]) -> Dict[str, Tensor]:
@@ -211,15 +216,34 @@ class CadReconModule(pl.LightningModule):
         self.test_metrics = ProgramMetrics(prefix="test/", geometry=hp.eval_geometry, workers=hp.eval_workers,
                                            timeout_s=hp.eval_timeout_s, seed=hp.eval_seed)
 
-    def decode(self, out: Mapping[str, Tensor]) -> List[np.ndarray]:
-        """Logits -> one unpadded (N, 17) program per sample (constrained or argmax)."""
-        from cadrecon.cad.constrained import argmax_decode, constrained_decode, truncate_at_eos
+    def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False) -> List[np.ndarray]:
+        """Logits -> one unpadded (N, 17) program per sample (constrained or argmax); with
+        ``choose_buildable`` the constrained beam's most probable valid solid (kernel builds in a
+        worker pool that stays up until :meth:`close_decode_pool`)."""
+        from cadrecon.cad.constrained import (argmax_decode, constrained_candidates, most_buildable,
+                                              truncate_at_eos)
 
         commands = out["command_logits"].detach().float().cpu().numpy()
         args = out["args_logits"].detach().float().cpu().numpy()
-        if self.hparams.constrained_decoding:
-            return [constrained_decode(c, a, beam_size=self.hparams.beam_size) for c, a in zip(commands, args)]
-        return [truncate_at_eos(argmax_decode(c, a)) for c, a in zip(commands, args)]
+        if not self.hparams.constrained_decoding:
+            return [truncate_at_eos(argmax_decode(c, a)) for c, a in zip(commands, args)]
+        candidates = [constrained_candidates(c, a, beam_size=self.hparams.beam_size) for c, a in zip(commands, args)]
+        if choose_buildable:
+            return most_buildable(candidates, self._decode_pool())
+        return [options[0] for options in candidates]
+
+    def _decode_pool(self):
+        """The kernel worker pool of ``choose_buildable``, started on first use."""
+        if self._pool is None:
+            from cadrecon.cad.pool import WorkerPool
+
+            self._pool = WorkerPool(workers=self.hparams.eval_workers, timeout_s=self.hparams.eval_timeout_s)
+        return self._pool
+
+    def close_decode_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
 
     def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> Dict[str, Any]:
         out = self(batch)
@@ -227,7 +251,7 @@ class CadReconModule(pl.LightningModule):
         batch_size = batch["images"].shape[0]
         self.log(f"{stage}/loss", losses["loss"], batch_size=batch_size, sync_dist=False, on_epoch=True,
                  on_step=False)
-        programs = self.decode(out)
+        programs = self.decode(out, choose_buildable=stage == "test" and self.hparams.choose_buildable)
         metrics.update(programs, batch["cad"], points=batch.get("points"), ids=batch["id"])
         return {"programs": programs, "view_weights": out["view_weights"].detach().cpu()}
 
@@ -248,6 +272,7 @@ class CadReconModule(pl.LightningModule):
         results = self.test_metrics.compute_flat()
         self.log_dict(results, sync_dist=False)
         self.test_metrics.reset()
+        self.close_decode_pool()
         if self.trainer.is_global_zero:
             self._write_metrics_json("test", results)
 
@@ -261,6 +286,9 @@ class CadReconModule(pl.LightningModule):
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> Dict[str, Any]:
         out = self(batch)
-        return {"id": batch["id"], "programs": self.decode(out),
+        return {"id": batch["id"], "programs": self.decode(out, choose_buildable=self.hparams.choose_buildable),
                 "view_weights": out["view_weights"].detach().cpu(),
                 "view_index": batch["view_index"].cpu()}
+
+    def on_predict_epoch_end(self) -> None:
+        self.close_decode_pool()

@@ -165,7 +165,10 @@ def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: Opti
     batch = images_to_float(batch)
     with torch.inference_mode():
         out = model.module(batch)
-    program = np.asarray(model.module.decode(out)[0], dtype=np.int64)
+    try:  # a STEP file is the point: of the beam's programs, the most probable valid solid
+        program = np.asarray(model.module.decode(out, choose_buildable=True)[0], dtype=np.int64)
+    finally:
+        model.module.close_decode_pool()
     return program, out["view_weights"][0].float().cpu().numpy()
 
 
