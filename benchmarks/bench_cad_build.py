@@ -131,9 +131,9 @@ def main() -> None:
         "Presets (`SynthConfig.preset(name)`, `cadrecon cad synth --preset NAME`): `default` draws 1-6 "
         "sketch-extrude steps, 0-4 holes in the base profile, 14 outline families (rectangles, rounded and "
         "chamfered rectangles, slots, circles, polygons, L/T/U/plus shapes, arches, gables, trapezoids, half "
-        "discs), all six axis planes and 15% rotated ones; `quickstart` draws 1-3 steps, 0-2 holes, six outline "
-        "families and sizes on a coarser grid (1/16 instead of 1/32 of the unit), for a model trained on a CPU "
-        "in minutes.",
+        "discs), all six axis planes and 15% rotated ones; `quickstart` draws 1-2 steps (a join or a cut), 0-2 "
+        "holes, five outline families, the three standard planes and sizes on a coarser grid (1/16 instead of "
+        "1/32 of the unit), for a model trained on a CPU in minutes.",
         "",
         "## Generation (`cadrecon.cad.synth`, default preset, seed 0)",
         "",
