@@ -25,7 +25,9 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
 SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
-REPORTED = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio")
+# acc_param_shapes: ACC_param only averages over shapes with a right curve/Ext command, and a
+# constant program has few of those; the share says on how many its ACC_param stands
+REPORTED = ("acc_cmd", "acc_param", "acc_param_shapes", "cd_mean", "cd_median", "invalid_ratio")
 
 log = logging.getLogger("cadrecon.quickstart")
 

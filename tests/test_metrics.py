@@ -164,7 +164,8 @@ def test_shape_without_eligible_rows_is_nan_like_deepcad() -> None:
         param.update(pad_programs([all_wrong, right]), pad_programs([gt, gt]))
         value = param.compute().item()
         assert (math.isnan(value) and math.isnan(expected)) or value == expected
-        assert param.n_undefined.item() == 1
+        assert param.n_undefined.item() == 1 and param.defined_share() == 0.5
+    assert math.isnan(ParameterAccuracy().defined_share())
     with pytest.raises(ValueError, match="nan_policy"):
         ParameterAccuracy(nan_policy="ignore")
 

@@ -17,6 +17,7 @@ import numpy as np
 METRIC_FORMATS = {
     "acc_cmd": ("ACC cmd ↑", 100.0, 2),
     "acc_param": ("ACC param ↑", 100.0, 2),
+    "acc_param_shapes": ("shapes in ACC param %", 100.0, 1),
     "cd_mean": ("Mean CD ×10³ ↓", 1e3, 3),
     "cd_trimmed_mean": ("Trimmed CD ×10³ ↓", 1e3, 3),
     "cd_median": ("Med CD ×10³ ↓", 1e3, 3),

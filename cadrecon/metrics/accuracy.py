@@ -189,6 +189,7 @@ class ParameterAccuracy(_ProgramMetric):
         self.add_state("acc_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("n_shapes", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
         self.add_state("n_undefined", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+        self._defined_share = float("nan")
 
     def _accumulate(self, cmp: ProgramComparison) -> None:
         kept = cmp.arg_used & cmp.param_rows[..., None]  # (B, L, 16)
@@ -200,9 +201,17 @@ class ParameterAccuracy(_ProgramMetric):
         self.n_undefined += int((~defined).sum())
 
     def compute(self) -> Tensor:
+        # compute() sees the states summed over ranks; kept for defined_share()
+        counted = int(self.n_shapes + self.n_undefined)
+        self._defined_share = int(self.n_shapes) / counted if counted else float("nan")
         if self.nan_policy == "propagate" and self.n_undefined > 0:
             return torch.tensor(float("nan"), dtype=torch.float64, device=self.acc_sum.device)
         return self.acc_sum / self.n_shapes
+
+    def defined_share(self) -> float:
+        """The share of shapes the last :meth:`compute` averaged over (all ranks): ACC_param is
+        the accuracy on those; a constant program can score high on the few it matches."""
+        return self._defined_share
 
 
 class CommandBreakdown(_ProgramMetric):

@@ -73,6 +73,9 @@ class ProgramMetrics(nn.Module):
     def compute_flat(self) -> Dict[str, Tensor]:
         """``{prefix + key: scalar}`` with the keys of ``cadrecon eval deepcad``."""
         out = {"acc_cmd": self.acc_cmd.compute(), "acc_param": self.acc_param.compute()}
+        # ACC_param averages over the shapes with a right curve/Ext command only: the share of
+        # shapes it covers says what it is the accuracy of (a constant program may cover few)
+        out["acc_param_shapes"] = self.acc_param.defined_share()
         for name, value in self.primitives.compute().items():
             out[PRIMITIVE_KEYS.get(name, name)] = value
         if self.geometry:
