@@ -1,7 +1,8 @@
 # The CPU quickstart: the paper's architecture at toy size, trained from scratch on the
 # synthetic benchmark (`cadrecon quickstart` builds it). Same code path as configs/full.yaml;
-# only sizes differ: a 2-layer VGGT-style backbone (64 wide, conv patch embed, no pretrained
-# weights, so fine-tuned fully rather than with LoRA), 112 px views, a small decoder.
+# sizes differ (a 2-layer VGGT-style backbone, 64 wide, conv patch embed, no pretrained weights,
+# so fine-tuned fully rather than with LoRA; 112 px views; a small decoder), and two choices for
+# a model trained for minutes, both marked below: Gaussian argument targets, buildable decoding.
 seed_everything: 0
 trainer:
   accelerator: cpu
