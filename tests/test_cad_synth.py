@@ -273,5 +273,9 @@ def test_synth_command_writes_vectors_report_and_previews(tmp_path: Path, capsys
     image = np.asarray(Image.open(previews[0]))
     assert image.shape == (256, 512, 3) and (image < 250).any()  # two views, something drawn
     assert "extrusions per program" in capsys.readouterr().out
+    # the folder builds as it is: its reports are not taken for programs
+    main(["cad", "build", str(tmp_path), "-o", str(tmp_path / "built"), "--format", "step", "--workers", "1"])
+    built = json.loads((tmp_path / "built" / "report.json").read_text())
+    assert len(built) == 3 and all(entry["status"] == "ok" for entry in built.values())
     # The folder's reports are not read as programs.
     assert stats_command([str(tmp_path)])["sets"][str(tmp_path)]["programs"] == 3

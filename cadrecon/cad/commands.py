@@ -22,7 +22,7 @@ from cadrecon.cad.sequence import CADSequence
 
 REPORT_NAME = "report.json"
 SYNTH_SUMMARY_NAME = "synth.json"
-# Files cadrecon writes beside programs; ``stats`` does not read them as programs in a folder.
+# Files cadrecon writes beside programs: in a folder they are not read as programs.
 _NOT_PROGRAMS = (REPORT_NAME, SYNTH_SUMMARY_NAME, "manifest.json")
 BUILD_SUFFIXES = (".json",) + VECTOR_SUFFIXES
 POINTS_SUFFIX = "_points.ply"  # surface samples: DeepCAD's point-cloud PLY (float32 vertices)
@@ -31,7 +31,8 @@ Report = Dict[str, Dict[str, object]]
 
 
 def find_sources(src: Iterable[str], suffixes: Sequence[str]) -> List[Path]:
-    """Files named in ``src`` plus, for each folder, every file below it with one of ``suffixes``.
+    """Files named in ``src`` plus, for each folder, every file below it with one of ``suffixes``
+    (except the reports cadrecon writes beside programs, ``_NOT_PROGRAMS``).
 
     Sorted per argument, duplicates dropped; a path that does not exist is an error up front
     (a typo should not produce an empty report).
@@ -40,7 +41,8 @@ def find_sources(src: Iterable[str], suffixes: Sequence[str]) -> List[Path]:
     for entry in src:
         path = Path(entry)
         if path.is_dir():
-            found += sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in suffixes)
+            found += sorted(p for p in path.rglob("*")
+                            if p.is_file() and p.suffix.lower() in suffixes and p.name not in _NOT_PROGRAMS)
         elif path.is_file():
             found.append(path)
         else:
@@ -289,8 +291,7 @@ def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = Fa
     problems: Dict[str, Dict[str, Optional[str]]] = {}
     groups = [[entry] for entry in src] if per_source else [src]
     for group in groups:
-        paths = [p for entry in group for p in find_sources([entry], BUILD_SUFFIXES)
-                 if Path(entry).is_file() or p.name not in _NOT_PROGRAMS]
+        paths = [p for entry in group for p in find_sources([entry], BUILD_SUFFIXES)]
         vectors, unread = read_vectors(_progress(paths, len(paths), "stats"))
         problems.update(unread)
         statistics = program_stats(vectors)
