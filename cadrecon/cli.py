@@ -78,7 +78,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     if command not in TOOL_GROUPS:
         print(f"cadrecon: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
-    run_group(command, rest)
+    try:
+        run_group(command, rest)
+    except (ValueError, FileNotFoundError) as error:
+        # what the tool commands raise for a bad option or input, naming it: a usage error,
+        # not a traceback (the Python API, run_group, still raises)
+        print(f"cadrecon {command}: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from error
 
 
 if __name__ == "__main__":
