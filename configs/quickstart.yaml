@@ -58,7 +58,9 @@ model:
   scheduler: cosine
   warmup_steps: 50
   constrained_decoding: true
-  beam_size: 4
+  # 8 chosen on the validation split (68 models, cadrecon quickstart's own checkpoint): with
+  # choose_buildable, invalid 13.2% at beam 4, 5.9% at 8, 5.9% at 16 (ACC_param 0.632/0.635/0.625)
+  beam_size: 8
   choose_buildable: true  # test/predict: the beam's most probable program that is a valid solid
   eval_geometry: true
   eval_workers: 2

@@ -58,12 +58,15 @@ class ProgramMetrics(nn.Module):
 
         ids = list(ids) if ids is not None else [str(i) for i in range(len(programs))]
         scores = score_reconstructions(ids, list(programs), list(points.detach().cpu().numpy()),
-                                       seed=self.seed, pool=self._worker_pool())
+                                       seed=self.seed, pool=self.worker_pool())
         distances = [s.chamfer for s in scores if not s.invalid]
         self.chamfer.update(torch.tensor(distances, dtype=torch.float64))
         self.invalid.update(torch.tensor([s.invalid for s in scores]))
 
-    def _worker_pool(self):
+    def worker_pool(self):
+        """The kernel worker pool that builds the predictions, started on first use and shut down
+        by :meth:`close` (so a caller that builds the same programs, e.g. to choose among a
+        beam's candidates, can share it)."""
         if self._pool is None:
             from cadrecon.cad.pool import WorkerPool
 
