@@ -124,7 +124,7 @@ def main() -> None:
         generation_s = generate(args.n, build_dir)
         cpu_ms, draws = generation_cpu_ms(args.cpu_n)
         calls = [cli_build(build_dir, tmp_dir / f"built_{i}") for i in range(args.calls)]
-        cli = max(calls, key=lambda c: -c["wall_s"])  # the fastest call
+        cli = min(calls, key=lambda c: c["wall_s"])  # the fastest call
         single = in_process_build(sorted(build_dir.glob("*.npy")))
         stats_name, quick_name = f"synth_default_{args.stats_n}", f"synth_quickstart_{args.stats_n}"
         stats_s = generate(args.stats_n, tmp_dir / stats_name)
