@@ -136,7 +136,6 @@ class CadReconModule(pl.LightningModule):
             terms = [t for t in terms if t["name"] != "camera"]
         self.losses = LossSet(terms)
         self._init_metrics()
-        self._pool = None
 
     # ------------------------------------------------------------------ model
     def forward(self, batch: Mapping[str, Any]) -> Dict[str, Tensor]:
@@ -216,10 +215,10 @@ class CadReconModule(pl.LightningModule):
         self.test_metrics = ProgramMetrics(prefix="test/", geometry=hp.eval_geometry, workers=hp.eval_workers,
                                            timeout_s=hp.eval_timeout_s, seed=hp.eval_seed)
 
-    def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False, pool: Any = None) -> List[np.ndarray]:
+    def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False) -> List[np.ndarray]:
         """Logits -> one unpadded (N, 17) program per sample (constrained or argmax); with
-        ``choose_buildable`` the constrained beam's most probable valid solid, built in ``pool``
-        (default: the module's kernel worker pool, up until :meth:`close_decode_pool`)."""
+        ``choose_buildable`` the constrained beam's most probable valid solid, built in the test
+        metrics' kernel worker pool (up until :meth:`close_decode_pool`)."""
         from cadrecon.cad.constrained import (argmax_decode, constrained_candidates, most_buildable,
                                               truncate_at_eos)
 
@@ -229,21 +228,12 @@ class CadReconModule(pl.LightningModule):
             return [truncate_at_eos(argmax_decode(c, a)) for c, a in zip(commands, args)]
         candidates = [constrained_candidates(c, a, beam_size=self.hparams.beam_size) for c, a in zip(commands, args)]
         if choose_buildable:
-            return most_buildable(candidates, pool if pool is not None else self._decode_pool())
+            # the test metrics build every prediction in this pool too: one pool, not two
+            return most_buildable(candidates, self.test_metrics.worker_pool())
         return [options[0] for options in candidates]
 
-    def _decode_pool(self):
-        """The kernel worker pool of ``choose_buildable`` outside the test stage, started on first use."""
-        if self._pool is None:
-            from cadrecon.cad.pool import WorkerPool
-
-            self._pool = WorkerPool(workers=self.hparams.eval_workers, timeout_s=self.hparams.eval_timeout_s)
-        return self._pool
-
     def close_decode_pool(self) -> None:
-        if self._pool is not None:
-            self._pool.close()
-            self._pool = None
+        self.test_metrics.close()
 
     def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> Dict[str, Any]:
         out = self(batch)
@@ -251,11 +241,7 @@ class CadReconModule(pl.LightningModule):
         batch_size = batch["images"].shape[0]
         self.log(f"{stage}/loss", losses["loss"], batch_size=batch_size, sync_dist=False, on_epoch=True,
                  on_step=False)
-        choose_buildable = stage == "test" and self.hparams.choose_buildable
-        # The test metrics build every prediction in their kernel pool anyway: the beam's
-        # candidates are built in the same one rather than in a second pool
-        pool = metrics.worker_pool() if choose_buildable and metrics.geometry else None
-        programs = self.decode(out, choose_buildable=choose_buildable, pool=pool)
+        programs = self.decode(out, choose_buildable=stage == "test" and self.hparams.choose_buildable)
         metrics.update(programs, batch["cad"], points=batch.get("points"), ids=batch["id"])
         return {"programs": programs, "view_weights": out["view_weights"].detach().cpu()}
 
@@ -275,8 +261,7 @@ class CadReconModule(pl.LightningModule):
     def on_test_epoch_end(self) -> None:
         results = self.test_metrics.compute_flat()
         self.log_dict(results, sync_dist=False)
-        self.test_metrics.reset()
-        self.close_decode_pool()
+        self.test_metrics.reset()  # also shuts down the kernel worker pool
         if self.trainer.is_global_zero:
             self._write_metrics_json("test", results)
 
