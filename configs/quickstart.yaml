@@ -59,7 +59,8 @@ model:
   warmup_steps: 50
   constrained_decoding: true
   # 8 chosen on the validation split (68 models, cadrecon quickstart's own checkpoint): with
-  # choose_buildable, invalid 13.2% at beam 4, 5.9% at 8, 5.9% at 16 (ACC_param 0.632/0.635/0.625)
+  # choose_buildable, invalid 0% at beam 4, 8 and 16; one valid solid for 24 / 30 / 38 models
+  # (the rest are invalid B-Reps that still sample); ACC_param 0.630 / 0.619 / 0.619
   beam_size: 8
   choose_buildable: true  # test/predict: the beam's most probable program that is a valid solid
   eval_geometry: true

@@ -12,6 +12,7 @@ from cadrecon.cad.constants import (
     ARC_IDX,
     ARG_NAMES,
     CIRCLE_IDX,
+    CUT,
     EOS_IDX,
     EOS_VEC,
     EXT_IDX,
@@ -310,3 +311,20 @@ def test_the_kernel_picks_the_most_probable_valid_solid() -> None:
         chosen = most_buildable([[flat, solid], [solid, flat], [flat]], pool)
     for picked, expected in zip(chosen, [solid, solid, flat]):
         np.testing.assert_array_equal(picked, expected)
+
+
+def test_a_program_that_cuts_everything_away_ranks_below_an_invalid_solid() -> None:
+    from cadrecon.cad.mesh import BuildJob
+    from cadrecon.cad.pool import WorkerPool
+    from cadrecon.cad.sequence import vector_geometry
+
+    flat = program(SOL, row(LINE_IDX, x=64, y=128), row(LINE_IDX, x=192, y=128), row(LINE_IDX, x=128, y=128),
+                   ext(), EOS)  # one invalid solid
+    emptied = program(SOL, *TRIANGLE, ext(), SOL, *TRIANGLE, ext(b=CUT), EOS)  # the cut removes the body
+    assert check_program(emptied) == []
+    built = BuildJob(n_points=0, require_valid=False, convert=vector_geometry)(("emptied", emptied))
+    assert built.n_solids == 0  # built without an error: nothing to sample or export
+    with WorkerPool(workers=1, timeout_s=30) as pool:
+        chosen = most_buildable([[emptied, flat], [emptied]], pool)
+    np.testing.assert_array_equal(chosen[0], flat)
+    np.testing.assert_array_equal(chosen[1], emptied)  # nothing better: the most probable

@@ -469,11 +469,14 @@ def constrained_candidates(command_logits: Any, args_logits: Any, beam_size: int
 
 def most_buildable(candidates: Sequence[Sequence[np.ndarray]], pool: Any) -> List[np.ndarray]:
     """Per sample, the first of its candidate programs (most probable first) that the kernel
-    builds into one valid solid with closed wires; failing that the first that builds at all;
-    failing that the first.
+    builds into one valid solid with closed wires; failing that the first that builds into
+    something with a solid in it (invalid or several solids: it can still be sampled and
+    exported); failing that the first.
 
     The grammar guarantees a program the kernel can start on, not that its loops avoid each
-    other or that a cut leaves material; the kernel settles that. Every candidate is built once
+    other or that a cut leaves material; the kernel settles that. A program whose cut removes
+    everything builds without an error into an empty shape, which no metric or export can use:
+    it ranks with the failures. Every candidate is built once
     in ``pool`` (a :class:`cadrecon.cad.pool.WorkerPool`), so one that hangs or crashes OCCT
     costs its time slot only.
     """
@@ -481,9 +484,9 @@ def most_buildable(candidates: Sequence[Sequence[np.ndarray]], pool: Any) -> Lis
     from cadrecon.cad.sequence import vector_geometry
 
     tasks = [((i, k), np.asarray(vec)) for i, options in enumerate(candidates) for k, vec in enumerate(options)]
-    rank = {}  # (sample, candidate) -> 0 one valid solid, 1 builds; absent: does not build
+    rank = {}  # (sample, candidate) -> 0 one valid solid, 1 a non-empty shape; absent: nothing usable
     for result in pool.imap_unordered(BuildJob(n_points=0, require_valid=False, convert=vector_geometry), tasks):
-        if result.ok:
+        if result.ok and result.value.n_solids > 0:
             built = result.value
             rank[tasks[result.index][0]] = 0 if built.valid and built.n_solids == 1 and built.wires_closed else 1
     chosen = []
