@@ -79,6 +79,12 @@ def program(*rows: np.ndarray) -> np.ndarray:
     return np.stack(rows)
 
 
+def flat_program() -> np.ndarray:
+    """Grammatical, but its three end points are collinear: the kernel builds one invalid solid."""
+    return program(SOL, row(LINE_IDX, x=64, y=128), row(LINE_IDX, x=192, y=128), row(LINE_IDX, x=128, y=128),
+                   ext(), EOS)
+
+
 @pytest.mark.parametrize("sample_id", REFERENCE_IDS)
 def test_reference_programs_are_valid(deepcad_fixtures: Path, sample_id: str) -> None:
     assert check_program(reference(deepcad_fixtures, sample_id)) == []
@@ -302,9 +308,7 @@ def test_the_beam_offers_grammatical_candidates_best_first() -> None:
 def test_the_kernel_picks_the_most_probable_valid_solid() -> None:
     from cadrecon.cad.pool import WorkerPool
 
-    # grammatical, but its three end points are collinear: the kernel makes no solid of it
-    flat = program(SOL, row(LINE_IDX, x=64, y=128), row(LINE_IDX, x=192, y=128), row(LINE_IDX, x=128, y=128),
-                   ext(), EOS)
+    flat = flat_program()
     solid = program(SOL, *TRIANGLE, ext(), EOS)
     assert check_program(flat) == [] == check_program(solid)
     with WorkerPool(workers=1, timeout_s=30) as pool:
@@ -318,8 +322,7 @@ def test_a_program_that_cuts_everything_away_ranks_below_an_invalid_solid() -> N
     from cadrecon.cad.pool import WorkerPool
     from cadrecon.cad.sequence import vector_geometry
 
-    flat = program(SOL, row(LINE_IDX, x=64, y=128), row(LINE_IDX, x=192, y=128), row(LINE_IDX, x=128, y=128),
-                   ext(), EOS)  # one invalid solid
+    flat = flat_program()  # one invalid solid
     emptied = program(SOL, *TRIANGLE, ext(), SOL, *TRIANGLE, ext(b=CUT), EOS)  # the cut removes the body
     assert check_program(emptied) == []
     built = BuildJob(n_points=0, require_valid=False, convert=vector_geometry)(("emptied", emptied))
