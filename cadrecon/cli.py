@@ -30,6 +30,7 @@ TOOL_GROUPS: Dict[str, tuple[str, str]] = {
 # single commands with their own parser: name -> (module exposing main(argv), summary)
 LEAF_COMMANDS: Dict[str, tuple[str, str]] = {
     "quickstart": ("cadrecon.quickstart", "the main job on the embedded synthetic benchmark, end to end"),
+    "pretrain": ("cadrecon.pretrain", "geometric pretraining of the backbone (depth, cameras) -> a VGGT-layout prior"),
     "sweep": ("cadrecon.sweep", "run every variant of one ablation table (ablations/*.yaml), or print/queue them"),
     "report": ("cadrecon.eval.report_command", "the paper's tables, plots and a gallery from sweep folders (md + html)"),
     "reconstruct": ("cadrecon.reconstruct.pipeline", "your own object from images or a video -> program, STEP, STL"),

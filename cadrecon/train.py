@@ -60,7 +60,8 @@ class CadReconCLI(LightningCLI):
         })
 
 
-def run_lightning_cli(argv: List[str], run: bool = True) -> CadReconCLI:
+def run_lightning_cli(argv: List[str], run: bool = True, model_class: type = CadReconModule,
+                      cli_class: type = CadReconCLI) -> LightningCLI:
     """Parse ``argv`` (``fit -c X.yaml ...``, or without the sub-command when ``run`` is False)
     and run it; returns the CLI with its model, datamodule and trainer."""
     # wandb stays offline unless the user configured it (WANDB_MODE / WANDB_API_KEY).
@@ -69,8 +70,8 @@ def run_lightning_cli(argv: List[str], run: bool = True) -> CadReconCLI:
     # call (the quickstart) presents its arguments there too.
     saved, sys.argv = sys.argv, [sys.argv[0], *argv]
     try:
-        return CadReconCLI(
-            CadReconModule,
+        return cli_class(
+            model_class,
             ShardDataModule,
             run=run,
             seed_everything_default=0,

@@ -16,6 +16,8 @@ real ones (training batches draw one view count per batch, so they are never pad
     cad         int64   (B, MAX_TOTAL_LEN, 17) padded with EOS rows
     cad_length  int64   (B,)     rows up to and including the first EOS
     points      float32 (B, 8096, 3) GT surface samples (the evaluation reference)
+    depths      float32 (B, S, H, W) camera-z depth, 0 = background (padded views too); only
+                when every sample of the batch has depth maps (``data build --depth``)
     id          list[str]
 
 The GT cameras are always in the batch, also when ``has_camera`` is False, so that the camera
@@ -59,6 +61,7 @@ class ModelSample:
     points: np.ndarray  # (8096, 3)
     meta: Dict[str, Any]
     frames: Optional[List[int]] = None
+    depths: Optional[np.ndarray] = None  # (len(frames), H, W) float32 camera z, 0 = background; optional
 
     def __post_init__(self) -> None:
         if self.frames is None:
@@ -108,7 +111,7 @@ def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | 
     rows = [position[v] for v in views]
     decoded = sample.images if rows == list(range(len(sample.frames))) else sample.images[rows]  # no copy if all
     images, K = resize_views(decoded, sample.intrinsics[views], image_size)
-    return {
+    item = {
         "id": sample.id,
         "images": images,
         "intrinsics": K,
@@ -119,6 +122,13 @@ def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | 
         "cad_length": torch.tensor(len(sample.cad), dtype=torch.int64),
         "points": torch.from_numpy(np.asarray(sample.points, dtype=np.float32)),
     }
+    if sample.depths is not None:
+        depths = torch.from_numpy(np.ascontiguousarray(sample.depths[rows]))  # (V, H, W)
+        if depths.shape[1:] != images.shape[1:3]:
+            # nearest neighbour: a depth is never blended with the background's 0
+            depths = F.interpolate(depths[:, None], size=tuple(images.shape[1:3]), mode="nearest")[:, 0]
+        item["depths"] = depths
+    return item
 
 
 def _batch_tensor(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
@@ -165,6 +175,8 @@ def collate_items(items: List[Dict[str, Any]], float_images: bool = True) -> Dic
     batch["view_mask"] = batch["view_index"] >= 0
     for key in ("cad", "cad_length", "points"):
         batch[key] = stacked(key)
+    if all("depths" in item for item in items):
+        batch["depths"] = padded("depths", 0.0)  # (B, S, H, W) float32, padded views all background
     return images_to_float(batch) if float_images else batch
 
 

@@ -100,6 +100,8 @@ class BuildSettings:
     # points fall a pixel or two off the silhouette at 224 px (tests/test_data_build.py).
     points_tessellation: str = "protocol"
     png_compression: int = 6  # zlib level of the PNG frames (0-9)
+    # Per-view camera-z depth maps (``000.depth.png`` ...), the targets of geometric pretraining
+    depth: bool = False
 
     def __post_init__(self) -> None:
         for name in ("views", "size", "shard_size", "points"):
@@ -197,20 +199,44 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
 
 
 def encode_png(image: np.ndarray, level: int = 6) -> bytes:
-    """(H, W, 3) uint8 -> an 8-bit RGB PNG, every row unfiltered, deflated at zlib ``level``.
+    """(H, W, 3) uint8 -> an 8-bit RGB PNG, or (H, W) uint16 -> a 16-bit grayscale PNG; every row
+    unfiltered, deflated at zlib ``level``.
 
     Pillow tries every row filter on every row, which costs 2-3x the deflate itself; renders of
     flat-shaded solids on white compress as well or better without filtering (measured at 224^2:
     1.1 ms and 1.9 KB per frame at level 6, against Pillow's 2.7 ms and 2.2 KB).
     """
-    image = np.ascontiguousarray(image, dtype=np.uint8)
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) image, got shape {image.shape}")
-    height, width, _ = image.shape
-    rows = np.concatenate([np.zeros((height, 1), np.uint8), image.reshape(height, width * 3)], axis=1)  # filter 0
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8 bits, RGB, deflate, no interlace
+    image = np.ascontiguousarray(image)
+    if image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8:
+        bit_depth, color_type, samples = 8, 2, image.reshape(image.shape[0], -1)
+    elif image.ndim == 2 and image.dtype == np.uint16:
+        bit_depth, color_type, samples = 16, 0, image.astype(">u2").view(np.uint8)  # PNG is big-endian
+    else:
+        raise ValueError(f"expected an (H, W, 3) uint8 or (H, W) uint16 image, got {image.dtype} {image.shape}")
+    height, width = image.shape[:2]
+    rows = np.concatenate([np.zeros((height, 1), np.uint8), samples.reshape(height, -1)], axis=1)  # filter 0
+    header = struct.pack(">IIBBBBB", width, height, bit_depth, color_type, 0, 0, 0)  # deflate, no interlace
     return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", header)
             + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + _png_chunk(b"IEND", b""))
+
+
+# Depth maps are stored as 16-bit PNGs: value * scale = camera z, 0 = background. One scale per
+# sample (its farthest surface maps to the top code), so the step is depth_max / 65535: about
+# 4e-5 model units at the benchmark's distances, far below a pixel's footprint (~2e-2 at 112 px).
+DEPTH_CODES = 65535
+
+
+def quantize_depth(depth: np.ndarray, mask: np.ndarray) -> Tuple[np.ndarray, float]:
+    """(V, H, W) float camera z and foreground mask -> (V, H, W) uint16 codes and their scale.
+
+    Foreground pixels get codes >= 1, so no surface reads as background after rounding."""
+    foreground = depth[mask]
+    if foreground.size == 0 or not np.isfinite(foreground).all() or foreground.min() <= 0:
+        raise ValueError("depth maps need a finite, positive depth on every foreground pixel")
+    scale = float(np.float32(foreground.max() / DEPTH_CODES))
+    codes = np.zeros(depth.shape, np.uint16)
+    codes[mask] = np.clip(np.rint(foreground / scale), 1, DEPTH_CODES).astype(np.uint16)
+    return codes, scale
 
 
 def render_tessellation(size: int) -> "Tessellation":
@@ -305,6 +331,11 @@ class SampleJob:
         members = [("cad.npy", _npy(vector.astype(np.int16)))]
         members += [(f"{v:03d}.png", encode_png(rendered.rgb[v], settings.png_compression))
                     for v in range(settings.views)]
+        if settings.depth:
+            codes, scale = quantize_depth(rendered.depth, rendered.mask)
+            meta["depth"] = {"encoding": "png16", "scale": scale, "background": 0, "kind": "camera_z"}
+            members += [(f"{v:03d}.depth.png", encode_png(codes[v], settings.png_compression))
+                        for v in range(settings.views)]
         members += [("intrinsics.npy", _npy(intrinsics.astype(np.float32))),
                     ("extrinsics.npy", _npy(extrinsics.astype(np.float32))),
                     ("points.npy", _npy(points.astype(np.float32))),
@@ -459,6 +490,12 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
     """
     from cadrecon.cad.pool import OK, WorkerPool
 
+    if settings.depth:
+        from cadrecon.render import RENDERERS
+
+        if not getattr(RENDERERS.get(settings.renderer), "gives_depth", False):
+            raise BuildError(f"--depth needs a renderer that gives depth maps; {settings.renderer!r} does not "
+                             f"(use egl or raycast)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / RECORDS_DIR).mkdir(exist_ok=True)

@@ -13,11 +13,12 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
           size: int = 224, renderer: str = "egl", shard_size: int = 256, workers: int = 2,
           timeout: float = 120.0, parts: int = 1, part: int = 0, png_compression: int = 6,
           split_fractions: Optional[List[float]] = None, points_tessellation: str = "protocol",
-          progress: bool = True) -> Dict[str, Any]:
+          depth: bool = False, progress: bool = True) -> Dict[str, Any]:
     """Benchmark shards of a source -> OUT/{split}-{index:06d}.tar + OUT/manifest.json.
 
     Every model gets VIEWS renders at SIZE x SIZE along a hand-held orbit, its program and 8096
-    GT surface points, all seeded by SEED and the model's id. Resumable: rerun the same command
+    GT surface points, all seeded by SEED and the model's id; with --depth also each view's
+    camera-z depth map (16-bit PNG, scale in meta.json), for ``cadrecon pretrain``. Resumable: rerun the same command
     after an interruption; finished shards are kept. With PARTS > 1 this builds part PART only
     and writes OUT/manifest.part-PART.json (join them with ``cadrecon data merge``).
     """
@@ -45,7 +46,8 @@ def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] 
     else:
         raise ValueError(f"unknown source {source!r}; known: {', '.join(SOURCE_NAMES)}")
     settings = BuildSettings(views=views, size=size, renderer=renderer, shard_size=shard_size, seed=seed,
-                             points_tessellation=points_tessellation, png_compression=png_compression)
+                             points_tessellation=points_tessellation, png_compression=png_compression,
+                             depth=depth)
     return build_shards(model_source, out, settings, workers=workers, timeout_s=timeout, parts=parts,
                         part=part, progress=progress)
 
@@ -95,6 +97,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(default: %(default)s)")
     parser.add_argument("--png-compression", dest="png_compression", type=int, default=6,
                         help="zlib level of the PNG frames, 0-9 (default: %(default)s)")
+    parser.add_argument("--depth", action="store_true",
+                        help="also store each view's depth map (000.depth.png ..., for cadrecon pretrain)")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     parser.set_defaults(run=build)
 

@@ -314,6 +314,16 @@ def _decode_png(data: bytes) -> np.ndarray:
     return np.asarray(image if image.mode == "RGB" else image.convert("RGB"))
 
 
+def _decode_depth_png(data: bytes, scale: float) -> np.ndarray:
+    """(H, W) float32 camera z of one 16-bit depth PNG (code * scale; 0 stays 0 = background)."""
+    from PIL import Image
+
+    image = Image.open(io.BytesIO(data))
+    if image.mode not in ("I;16", "I;16B", "I"):
+        raise ShardError(f"depth map is a {image.mode} PNG, expected 16-bit grayscale")
+    return np.asarray(image).astype(np.float32) * np.float32(scale)
+
+
 def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -> ModelSample:
     """Decode one raw sample, PNG-decoding only the ``frames`` asked for (all by default).
     Raises ShardError naming the shard and sample."""
@@ -327,6 +337,11 @@ def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -
         images = np.stack(decoded) if decoded else np.empty((0, 0, 0, 3), np.uint8)  # (len(frames), H, W, 3)
         arrays = {name: np.load(io.BytesIO(raw[name]), allow_pickle=False) for name in ARRAY_MEMBERS}
         meta = json.loads(raw["meta.json"])
+        depths = None
+        if "depth" in meta:  # per-view depth maps (``data build --depth``)
+            scale = float(meta["depth"]["scale"])
+            decoded_depths = [_decode_depth_png(raw[f"{i:03d}.depth.png"], scale) for i in frames]
+            depths = np.stack(decoded_depths) if decoded_depths else np.empty((0, 0, 0), np.float32)
     except ShardError:
         raise
     except KeyError as error:
@@ -339,7 +354,7 @@ def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -
     return ModelSample(id=meta.get("id", raw["__key__"]), images=images,
                        intrinsics=arrays["intrinsics.npy"], extrinsics=arrays["extrinsics.npy"],
                        cad=arrays["cad.npy"].astype(np.int64), points=arrays["points.npy"], meta=meta,
-                       frames=frames)
+                       frames=frames, depths=depths)
 
 
 def read_shard(shards: SplitShards, index: int, lenient: bool, skipped: Optional[SkippedShards],

@@ -12,6 +12,10 @@ give it weight 0, to switch it off) and feeds each head the inputs its ``forward
     camera_pred     (B, S, 9)          the camera decoder's pose encoding
     camera_target   (B, S, 9)          ``camera.camera_pose_encoding`` of the GT cameras
     camera_valid    (B, S) bool        views that are real and have a GT camera
+    depth_pred      (B, S, H, W)       the depth head's depth (geometric pretraining)
+    depth_conf      (B, S, H, W) > 1   its confidence
+    depths          (B, S, H, W)       GT camera-z depth, 0 on background (data batch)
+    view_mask       (B, S) bool        real views (data batch)
 """
 
 from __future__ import annotations
@@ -137,6 +141,64 @@ class CameraLoss(nn.Module):
         }
         out = {name: value.sum() / count for name, value in parts.items()}
         out["total"] = sum(self.weights[name] * out[name] for name in parts)
+        return out
+
+
+def _gradient_term(diff: Tensor, valid: Tensor, log_conf: Tensor, conf: Tensor, gamma: float, alpha: float
+                   ) -> Tensor:
+    """Confidence-weighted L1 of the horizontal and vertical differences of ``diff`` (N, H, W)
+    between neighbouring valid pixels, summed and divided by the valid pixels (VGGT's
+    ``gradient_loss`` with ``conf``)."""
+    total = diff.new_zeros(())
+    for axis in (1, 2):
+        n = diff.shape[axis]
+        first, second = diff.narrow(axis, 0, n - 1), diff.narrow(axis, 1, n - 1)
+        both = valid.narrow(axis, 0, n - 1) & valid.narrow(axis, 1, n - 1)
+        weight, log_weight = conf.narrow(axis, 1, n - 1), log_conf.narrow(axis, 1, n - 1)
+        term = gamma * (second - first).abs().clamp(max=100) * weight - alpha * log_weight
+        total = total + term[both].sum()
+    return total / valid.sum().clamp(min=1)
+
+
+@LOSSES.register("depth")
+class DepthLoss(nn.Module):
+    """VGGT's depth objective (``training/loss.py``: ``compute_depth_loss`` with ``gradient_loss_fn
+    = "grad+conf"``) over the foreground pixels of the real views:
+
+    conf = gamma |d_hat - d| c - alpha log c  (mean over pixels; c > 1 is the predicted confidence)
+    grad = the same confidence weighting on the differences between neighbouring pixels of
+           (d_hat - d), at ``scales`` scales (every 2^k-th pixel), averaged
+    reg  = mean |d_hat - d|  (logged; VGGT adds it to the objective too)
+    total = conf + reg + gradient_weight * grad
+
+    Depths are in the benchmark's metric units (DeepCAD's normalised frame), not rescaled per
+    scene as VGGT does for real scenes of arbitrary scale: every synthetic scene has the same
+    scale by construction, and a CAD program's sizes are absolute in that frame.
+    """
+
+    def __init__(self, gamma: float = 1.0, alpha: float = 0.2, gradient_weight: float = 1.0, scales: int = 3) -> None:
+        super().__init__()
+        self.gamma, self.alpha, self.gradient_weight, self.scales = gamma, alpha, gradient_weight, scales
+
+    def forward(self, depth_pred: Tensor, depth_conf: Tensor, depths: Tensor, view_mask: Tensor) -> Dict[str, Tensor]:
+        valid = (depths > 0) & view_mask[..., None, None]  # (B, S, H, W)
+        pred, conf, target = depth_pred.float(), depth_conf.float(), depths.float()
+        log_conf = conf.log()
+        error = (pred - target).abs()
+        count = valid.sum().clamp(min=1)
+        out = {
+            "reg": error[valid].sum() / count,
+            "conf": (self.gamma * error * conf - self.alpha * log_conf)[valid].sum() / count,
+        }
+        diff = (pred - target).flatten(0, 1)  # (B*S, H, W)
+        flat = [valid.flatten(0, 1), log_conf.flatten(0, 1), conf.flatten(0, 1)]
+        grad = diff.new_zeros(())
+        for scale in range(self.scales):
+            step = 2 ** scale
+            grad = grad + _gradient_term(diff[:, ::step, ::step], *(x[:, ::step, ::step] for x in flat),
+                                         gamma=self.gamma, alpha=self.alpha)
+        out["grad"] = grad / self.scales
+        out["total"] = out["conf"] + out["reg"] + self.gradient_weight * out["grad"]
         return out
 
 

@@ -52,6 +52,10 @@ class Shading:
 
 
 class Renderer(Protocol):
+    # Whether ``render`` returns a real camera-z depth map (``cadrecon data build --depth`` needs
+    # one); a renderer that only draws colour (e.g. a user's rasteriser) says False.
+    gives_depth: bool
+
     def render(
         self,
         mesh: "trimesh.Trimesh",

@@ -120,6 +120,8 @@ class EglRenderer:
     ``fallback_to_raycast`` is False, in which case it raises `RendererUnavailable`.
     """
 
+    gives_depth = True  # camera z written to a float32 colour attachment (not the z-buffer)
+
     def __init__(
         self, shading: Shading = Shading(), device_index: int | None = None, fallback_to_raycast: bool = True
     ) -> None:

@@ -28,6 +28,7 @@ class RaycastRenderer:
     """CPU ray caster on embree; several times slower than `egl` but exact and dependency-free."""
 
     name = "raycast"
+    gives_depth = True  # the hit triangle's plane, exact in float64
 
     def __init__(self, shading: Shading = Shading()) -> None:
         self.shading = shading

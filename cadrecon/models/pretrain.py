@@ -1,0 +1,179 @@
+"""Geometric pretraining of the backbone with VGGT's own objectives (``cadrecon pretrain``).
+
+    images (B,S,3,H,W) ─► aggregator (the VGGT backbone, its own camera tokens: no cameras in)
+        ├─ last layer, camera slot (B,S,2C) ─► camera_head ─► pose encoding (B,S,9), first view = identity
+        └─ patch tokens of ``depth_layers`` ─► depth_head ─► depth, confidence (B,S,H,W)
+    losses: camera (L1 on T, quaternion, focal: ``losses.CameraLoss``) + depth (VGGT's
+    confidence-weighted regression with the gradient term: ``losses.DepthLoss``)
+
+The attribute names are the official VGGT model's (``aggregator``, ``camera_head``,
+``depth_head``), so ``state_dict()`` already has the checkpoint layout of VGGT-1B's ``model.pt``
+and :class:`ExportPrior` writes it as such: ``model.backbone_checkpoint`` of a fine-tuning config
+loads the ``aggregator.`` part through the same strict loader as the official weights. (The word
+"aggregator" is VGGT's name for the backbone; cadrecon's cross-view aggregator is another module.)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import lightning.pytorch as pl
+import torch
+from lightning.pytorch import Callback
+from torch import Tensor
+
+from cadrecon.models import backbones
+from cadrecon.models.camera import CameraConditionDecoder, camera_pose_encoding
+from cadrecon.models.depth_head import DepthHead
+from cadrecon.models.losses import LossSet
+from cadrecon.render.pose_encoding import quat_to_mat
+
+log = logging.getLogger(__name__)
+
+# The prefixes of a prior's state dict, as in VGGT's model.pt
+PRIOR_PARTS = ("aggregator", "camera_head", "depth_head")
+
+
+class GeometricPretrainModule(pl.LightningModule):
+    """Args:
+        backbone / backbone_kwargs: the registered backbone (``vggt``) and its arguments; every
+            layer is returned (the depth head picks ``depth_layers``, the camera head the last).
+        camera_head_kwargs: arguments of :class:`CameraConditionDecoder` (hidden_dim, initial_fov).
+        depth_head_kwargs: arguments of :class:`DepthHead` beyond its input size (layers, features).
+        losses: loss terms (default: camera and depth, weight 1 each).
+        lr / weight_decay / betas / warmup_steps: AdamW with linear warm-up, then cosine decay.
+    """
+
+    def __init__(
+        self,
+        backbone: str = "vggt",
+        backbone_kwargs: Optional[Dict[str, Any]] = None,
+        camera_head_kwargs: Optional[Dict[str, Any]] = None,
+        depth_head_kwargs: Optional[Dict[str, Any]] = None,
+        losses: Optional[List[Dict[str, Any]]] = None,
+        lr: float = 1e-3,
+        weight_decay: float = 0.05,
+        betas: Sequence[float] = (0.9, 0.95),
+        warmup_steps: int = 100,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        kwargs = dict(backbone_kwargs or {})
+        kwargs["output_layers"] = None  # every layer: the depth head fuses several
+        self.aggregator = backbones.build(backbone, **kwargs)
+        feature_dim = self.aggregator.output_dim
+        self.camera_head = CameraConditionDecoder(in_dim=feature_dim, **(camera_head_kwargs or {}))
+        self.depth_head = DepthHead(in_dim=feature_dim, patch_size=self.aggregator.patch_size,
+                                    **(depth_head_kwargs or {}))
+        self.losses = LossSet(losses if losses is not None else [{"name": "camera"}, {"name": "depth"}])
+
+    def forward(self, images: Tensor) -> Dict[str, Tensor]:
+        """images (B, S, 3, H, W) in [0, 1] -> camera_pred (B, S, 9), depth_pred and depth_conf (B, S, H, W)."""
+        height, width = images.shape[-2:]
+        layers, patch_start = self.aggregator(images)  # VGGT's learned camera tokens: first view vs others
+        grid = self.aggregator.patch_grid(height, width)
+        depth, confidence = self.depth_head(layers, patch_start, grid)
+        return {"camera_pred": self.camera_head(layers[-1][:, :, 0].float()),
+                "depth_pred": depth, "depth_conf": confidence}
+
+    def _step(self, batch: Mapping[str, Any]) -> tuple[Dict[str, Tensor], Dict[str, Tensor]]:
+        if "depths" not in batch:
+            raise ValueError("geometric pretraining needs depth maps: build the shards with "
+                             "`cadrecon data build --depth`")
+        images = batch["images"]
+        out = self(images)
+        # cameras relative to the first view, as VGGT trains (the model sees no camera)
+        target = camera_pose_encoding(batch["extrinsics"], batch["intrinsics"], images.shape[-2:], "first_view")
+        losses = self.losses(camera_pred=out["camera_pred"], camera_target=target, camera_valid=batch["view_mask"],
+                             depth_pred=out["depth_pred"], depth_conf=out["depth_conf"], depths=batch["depths"],
+                             view_mask=batch["view_mask"])
+        return out, losses
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        _, losses = self._step(batch)
+        if not torch.isfinite(losses["loss"]):
+            # a NaN step would poison Adam's moments and every checkpoint after it
+            raise FloatingPointError(f"non-finite pretraining loss at step {self.global_step}: "
+                                     f"{ {k: float(v) for k, v in losses.items()} }")
+        batch_size = batch["images"].shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=batch_size)
+        self.log("train/loss_step", losses["loss"].detach(), prog_bar=True, batch_size=batch_size)
+        return losses["loss"]
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        out, losses = self._step(batch)
+        batch_size = batch["images"].shape[0]
+        errors = geometry_errors(out, batch)
+        self.log_dict({f"val/{k}": v for k, v in {**losses, **errors}.items()}, batch_size=batch_size,
+                      on_epoch=True, on_step=False)
+
+    def configure_optimizers(self) -> Dict[str, Any]:
+        hp = self.hparams
+        params = [p for p in self.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(params, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = min(hp.warmup_steps, total - 1)
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / (warmup + 1)
+            progress = (step - warmup) / max(1, total - warmup)
+            return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def prior_state_dict(self) -> Dict[str, Tensor]:
+        """The weights in VGGT's checkpoint layout: ``aggregator.*``, ``camera_head.*``, ``depth_head.*``."""
+        return {key: value.detach().cpu().clone() for key, value in self.state_dict().items()
+                if key.split(".", 1)[0] in PRIOR_PARTS}
+
+
+@torch.no_grad()
+def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> Dict[str, Tensor]:
+    """Interpretable validation errors: depth AbsRel over foreground pixels, and for the views
+    after the first, the camera centre's L1 error and the rotation's angle error in degrees."""
+    depths, view_mask = batch["depths"], batch["view_mask"]
+    valid = (depths > 0) & view_mask[..., None, None]
+    abs_rel = ((out["depth_pred"] - depths).abs() / depths.clamp(min=1e-6))[valid].mean()
+    images = batch["images"]
+    target = camera_pose_encoding(batch["extrinsics"], batch["intrinsics"], images.shape[-2:], "first_view")
+    pred = out["camera_pred"].float()
+    others = view_mask.clone()
+    others[:, 0] = False
+    relative = quat_to_mat(pred[..., 3:7][others]).transpose(-1, -2) @ quat_to_mat(target[..., 3:7][others])
+    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return {"depth_abs_rel": abs_rel,
+            "camera_center_l1": (pred[..., :3] - target[..., :3]).abs().sum(-1)[others].mean(),
+            "camera_rotation_deg": torch.rad2deg(torch.arccos(cos)).mean()}
+
+
+class ExportPrior(Callback):
+    """Write the pretrained weights in VGGT's checkpoint layout when training ends.
+
+    ``path`` (default ``<default_root_dir>/prior.pt``) gets a plain state dict (tensors only, so
+    ``torch.load(weights_only=True)`` reads it), written to a temporary file and renamed, and
+    only when every tensor is finite: a diverged run never replaces a good prior.
+    """
+
+    def __init__(self, path: Optional[str] = None) -> None:
+        self.path = path
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not trainer.is_global_zero or not isinstance(pl_module, GeometricPretrainModule):
+            return
+        state = pl_module.prior_state_dict()
+        bad = [key for key, value in state.items() if not torch.isfinite(value).all()]
+        if bad:
+            raise FloatingPointError(f"not writing the prior: non-finite weights in {bad[:5]}")
+        path = Path(self.path) if self.path else Path(trainer.default_root_dir) / "prior.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(path.name + ".tmp")
+        torch.save(state, temporary)
+        temporary.replace(path)
+        size = sum(v.numel() * v.element_size() for v in state.values())
+        log.info("wrote the prior %s (%d tensors, %.1f MB)", path, len(state), size / 1e6)
+

@@ -1,0 +1,42 @@
+"""``cadrecon pretrain -c configs/pretrain.yaml [--section.key=value ...]``: geometric pretraining.
+
+LightningCLI over :class:`~cadrecon.models.pretrain.GeometricPretrainModule` and the same
+:class:`~cadrecon.data.datamodule.ShardDataModule` as ``fit`` (shards built with ``--depth``);
+always the ``fit`` sub-command. Resumable like ``fit`` (``--ckpt_path last``); when training
+ends the weights are written in VGGT's checkpoint layout (``export.path``, by default
+``<trainer.default_root_dir>/prior.pt``), ready for ``model.backbone_checkpoint``.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import List, Optional
+
+from lightning.pytorch.callbacks import ModelCheckpoint
+
+from cadrecon.models.pretrain import ExportPrior, GeometricPretrainModule
+from cadrecon.train import CadReconCLI, ExactResume, run_lightning_cli
+
+
+class PretrainCLI(CadReconCLI):
+    """The fine-tuning CLI's callbacks, checkpoints chosen by validation loss, and the export."""
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.add_lightning_class_args(ExactResume, "exact_resume")
+        parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+        parser.add_lightning_class_args(ExportPrior, "export")
+        parser.set_defaults({
+            "checkpoint.monitor": "val/loss", "checkpoint.mode": "min",
+            "checkpoint.filename": "best", "checkpoint.save_last": True,
+        })
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "fit":  # accepted for symmetry with ``cadrecon fit``
+        argv = argv[1:]
+    run_lightning_cli(["fit", *argv], model_class=GeometricPretrainModule, cli_class=PretrainCLI)
+
+
+if __name__ == "__main__":
+    main()
