@@ -10,7 +10,8 @@ base:
 table:
   title: Ablation study on camera conditioning
   paper_label: tab:ablation_camera
-  columns: [acc_cmd, acc_param, cd_mean, cd_median]
+  # cd_median_ci_*: a bootstrap 95% interval of the median over the test shapes (2000 resamples)
+  columns: [acc_cmd, acc_param, cd_mean, cd_median, cd_median_ci_low, cd_median_ci_high, acc_ext_trans]
   rows:
     - label: Baseline
       variant: no_camera

@@ -3,7 +3,8 @@
 1. synthesize programs and build posed multi-view shards (``cadrecon data build --source synth``)
 2. train ``configs/quickstart.yaml`` (``cadrecon fit``)
 3. test the best checkpoint (ACC_cmd, ACC_param, Chamfer distance, invalid rate; GAD views)
-4. score the baseline that always predicts the training set's most common program
+4. score two baselines: the training set's most common program for every test model, and
+   nearest-neighbour retrieval of a training program by its views (``cadrecon.eval.retrieval``)
 5. write ``metrics.json`` and ``report.md`` / ``report.html`` with a few reconstructions
 
 Every step is resumable: rerunning the command reuses finished shards and a finished model.
@@ -148,13 +149,20 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     tested = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=chosen)[0]
     model_metrics = {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()}
 
-    _step(4, 5, "scoring the baseline: the training set's most common program for every test model")
+    _step(4, 5, "scoring the baselines: the most common training program, and retrieval by the views")
+    from cadrecon.eval.retrieval import ViewRetrieval, score_retrieval
+
     baseline = score_constant_program(shards, most_common_program(shards), workers, seed)
+    retrieval = ViewRetrieval(split_samples(shards, "train", frames=None))
+    # the same test views (GAD's choice) as the model's
+    retrieved_metrics, retrieved = score_retrieval(retrieval, cli.datamodule.test_dataloader(), workers, seed)
 
     _step(5, 5, f"writing {out / 'metrics.json'} and the report")
     result = {"model": {k: model_metrics.get(k) for k in REPORTED},
               "baseline": {k: baseline.get(k) for k in REPORTED},
-              "details": {"model": model_metrics, "baseline": baseline,
+              "retrieval": {k: retrieved_metrics.get(k) for k in REPORTED},
+              "details": {"model": model_metrics, "baseline": baseline, "retrieval": retrieved_metrics,
+                          "retrieved_ids": retrieved,
                           "models": models, "seed": seed, "config": str(config_path),
                           "wall_s": round(time.time() - started, 1)}}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
@@ -165,12 +173,13 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                f"each; a toy-size VGGT-CAD trained from scratch on one CPU ({config_path.name}). "
                "These numbers measure the pipeline on toy data, not the paper's setting."),
         tables=[Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
-                                     "Most common training program": result["details"]["baseline"]},
+                                     "Most common training program": result["details"]["baseline"],
+                                     "Nearest training model by its views": result["details"]["retrieval"]},
                       columns=REPORTED)],
         gallery=gallery(cli, shards, gallery_items, chosen),
         appendix={"Configuration": config_path.read_text()})
     paths = write_report(report, out)
-    print(json.dumps({k: result[k] for k in ("model", "baseline")}, indent=2))
+    print(json.dumps({k: result[k] for k in ("model", "baseline", "retrieval")}, indent=2))
     print(f"report: {paths['html']}  ({result['details']['wall_s']} s)", file=sys.stderr)
     return result
 

@@ -11,7 +11,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1500
+  max_steps: 1200
   max_epochs: -1
   val_check_interval: 1.0
   check_val_every_n_epoch: 1
@@ -47,10 +47,12 @@ model:
   warmup_steps: 100
 data:
   root: runs/pretrain/shards
-  batch_size: 16
+  batch_size: 8
   num_workers: 1
   image_size: 112
-  train_views: [2, 8]
+  # 2-4 views (VGGT trains on 2-24): a quarter of the quickstart's step cost, so the prior is
+  # made on the 2-core machine in under an hour
+  train_views: [2, 4]
   eval_views: 8
   selection: uniform
   use_cameras: false

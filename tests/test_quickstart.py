@@ -17,15 +17,17 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
     result = quickstart(str(out), models=40, seed=0, workers=2, max_steps=3, gallery_items=2)
     written = json.loads((out / "metrics.json").read_text())
     assert written == json.loads(json.dumps(result))
-    assert set(written["model"]) == set(REPORTED) == set(written["baseline"])
-    for scores in (written["model"], written["baseline"]):
+    assert set(written["model"]) == set(REPORTED) == set(written["baseline"]) == set(written["retrieval"])
+    for scores in (written["model"], written["baseline"], written["retrieval"]):
         assert 0.0 <= scores["acc_cmd"] <= 1.0 and 0.0 <= scores["invalid_ratio"] <= 1.0
-    # the constant prediction is a training program: it always builds
-    assert written["baseline"]["invalid_ratio"] == 0.0
+    # the constant prediction and the retrieved ones are training programs: they always build
+    assert written["baseline"]["invalid_ratio"] == 0.0 == written["retrieval"]["invalid_ratio"]
     manifest = json.loads((out / "shards" / "manifest.json").read_text())
+    retrieved = written["details"]["retrieved_ids"]  # test id -> the training model retrieved
+    assert len(retrieved) == manifest["counts"]["test"] and not set(retrieved) & set(retrieved.values())
     assert sum(manifest["counts"].values()) == 40 and manifest["counts"]["test"] > 0
     report = (out / "report.md").read_text()
-    assert "Most common training program" in report and "## Reconstructions" in report
+    assert "Most common training program" in report and "Nearest training model" in report and "## Reconstructions" in report
     assert (out / "report.html").stat().st_size > 0
 
     shards = sorted(p.stat().st_mtime_ns for p in (out / "shards").glob("*.tar"))

@@ -49,6 +49,8 @@ PAPER_FORMATS: Dict[str, MetricFormat] = {
     "cd_mean": MetricFormat("Mean CD ↓"),
     "cd_trimmed_mean": MetricFormat("Trimmed CD ↓"),
     "cd_median": MetricFormat("Med CD ↓"),
+    "cd_median_ci_low": MetricFormat("Med CD 95% low"),
+    "cd_median_ci_high": MetricFormat("Med CD 95% high"),
     "invalid_ratio": MetricFormat("IR ↓"),
     "acc_line": MetricFormat("Line ↑"),
     "acc_arc": MetricFormat("Arc ↑"),

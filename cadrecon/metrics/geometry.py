@@ -34,12 +34,30 @@ def median(values: Tensor) -> Tensor:
     return (ordered[(n - 1) // 2] + ordered[n // 2]) / 2
 
 
+def bootstrap_median_interval(values: Tensor, resamples: int = 2000, level: float = 0.95, seed: int = 0
+                              ) -> tuple[Tensor, Tensor]:
+    """Percentile bootstrap interval of the median: ``resamples`` draws of n values with
+    replacement (seeded, so a report is repeatable), the (1 - level) / 2 and (1 + level) / 2
+    quantiles of their medians. NaN for fewer than 2 values."""
+    n = values.numel()
+    if n < 2:
+        nan = torch.tensor(float("nan"), dtype=torch.float64)
+        return nan, nan
+    generator = torch.Generator().manual_seed(seed)
+    draws = values.double().cpu()[torch.randint(n, (resamples, n), generator=generator)].sort(dim=1).values
+    medians = (draws[:, (n - 1) // 2] + draws[:, n // 2]) / 2
+    tail = (1 - level) / 2
+    return torch.quantile(medians, tail), torch.quantile(medians, 1 - tail)
+
+
 class ChamferDistance(Metric):
-    """Mean, 10%-trimmed mean and median of per-shape Chamfer distances.
+    """Mean, 10%-trimmed mean and median of per-shape Chamfer distances, and a bootstrap 95%
+    interval of the median over the shapes (so a reader sees which differences are real).
 
     ``update(distances)`` takes the (B,) distances of the shapes that were valid (invalid ones go
-    to ``InvalidRate``). ``compute()`` -> ``{"mean", "trimmed_mean", "median"}`` (float64; NaN
-    without shapes, the trimmed mean NaN below 10 shapes, both as DeepCAD).
+    to ``InvalidRate``). ``compute()`` -> ``{"mean", "trimmed_mean", "median", "median_ci_low",
+    "median_ci_high"}`` (float64; NaN without shapes, the trimmed mean NaN below 10 shapes, both
+    as DeepCAD).
     """
 
     is_differentiable = False
@@ -62,7 +80,9 @@ class ChamferDistance(Metric):
     def compute(self) -> Dict[str, Tensor]:
         values = dim_zero_cat(self.distances) if len(self.distances) else torch.zeros(0, dtype=self.dtype)
         values = values.to(torch.float64)
-        return {"mean": values.mean(), "trimmed_mean": trimmed_mean(values), "median": median(values)}
+        low, high = bootstrap_median_interval(values)
+        return {"mean": values.mean(), "trimmed_mean": trimmed_mean(values), "median": median(values),
+                "median_ci_low": low.to(values.device), "median_ci_high": high.to(values.device)}
 
 
 class InvalidRate(Metric):

@@ -84,7 +84,8 @@ class ProgramMetrics(nn.Module):
         if self.geometry:
             chamfer = self.chamfer.compute()
             out.update(cd_mean=chamfer["mean"], cd_trimmed_mean=chamfer["trimmed_mean"],
-                       cd_median=chamfer["median"], invalid_ratio=self.invalid.compute())
+                       cd_median=chamfer["median"], cd_median_ci_low=chamfer["median_ci_low"],
+                       cd_median_ci_high=chamfer["median_ci_high"], invalid_ratio=self.invalid.compute())
         return {self.prefix + k: v.double() if torch.is_tensor(v) else torch.tensor(v, dtype=torch.float64)
                 for k, v in out.items()}
 

@@ -38,16 +38,20 @@ class ViewEncoder(nn.Module):
     """Shared conv encoder: one view's feature map (N, C_in, h, w) -> v (N, channels[-1])."""
 
     def __init__(self, in_channels: int, channels: Sequence[int] = (512, 256), kernel_size: int = 3,
-                 stride: int = 2) -> None:
+                 stride: int = 2, pooled_grid: int = 1) -> None:
         super().__init__()
         if not channels:
             raise ValueError("the view encoder needs at least one conv layer (channels is empty)")
+        if pooled_grid < 1:
+            raise ValueError(f"pooled_grid must be >= 1, got {pooled_grid}")
         layers = []
         for c_in, c_out in zip([in_channels, *channels[:-1]], channels):
             layers += [nn.Conv2d(c_in, c_out, kernel_size, stride, padding=kernel_size // 2, bias=False),
                        nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
-        self.layers = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten(1))
-        self.out_dim = channels[-1]
+        # pooled_grid 1 is the paper's global average; g > 1 keeps a g x g layout of the view
+        # (where in the image the features are), flattened: d_v = channels[-1] * g^2
+        self.layers = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(pooled_grid), nn.Flatten(1))
+        self.out_dim = channels[-1] * pooled_grid * pooled_grid
 
     def forward(self, features: Tensor) -> Tensor:
         return self.layers(features)
@@ -57,9 +61,9 @@ class ViewAggregator(nn.Module, ABC):
     """Base of the registered aggregators; subclasses define :meth:`pool`."""
 
     def __init__(self, in_channels: int = 2048, latent_dim: int = 256, channels: Sequence[int] = (512, 256),
-                 kernel_size: int = 3, stride: int = 2) -> None:
+                 kernel_size: int = 3, stride: int = 2, pooled_grid: int = 1) -> None:
         super().__init__()
-        self.encoder = ViewEncoder(in_channels, channels, kernel_size, stride)
+        self.encoder = ViewEncoder(in_channels, channels, kernel_size, stride, pooled_grid)
         self.project = nn.Linear(self.encoder.out_dim, latent_dim)
 
     def encode_views(self, features: Tensor, view_mask: Tensor) -> Tensor:
@@ -95,8 +99,8 @@ class AttentionAggregator(ViewAggregator):
     """Attention pooling: alpha = softmax_views(MLP(v_i)), f = sum_i alpha_i v_i."""
 
     def __init__(self, in_channels: int = 2048, latent_dim: int = 256, channels: Sequence[int] = (512, 256),
-                 kernel_size: int = 3, stride: int = 2, score_hidden: int = 128) -> None:
-        super().__init__(in_channels, latent_dim, channels, kernel_size, stride)
+                 kernel_size: int = 3, stride: int = 2, pooled_grid: int = 1, score_hidden: int = 128) -> None:
+        super().__init__(in_channels, latent_dim, channels, kernel_size, stride, pooled_grid)
         self.score = nn.Sequential(
             nn.Linear(self.encoder.out_dim, score_hidden), nn.Tanh(), nn.Linear(score_hidden, 1))
 

@@ -15,8 +15,10 @@ loads the ``aggregator.`` part through the same strict loader as the official we
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import time
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
@@ -151,16 +153,38 @@ def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> Dict
             "camera_rotation_deg": torch.rad2deg(torch.arccos(cos)).mean()}
 
 
+def reference_output(backbone: torch.nn.Module, image_size: int) -> Dict[str, Any]:
+    """A fingerprint of what ``backbone`` computes: its last layer on a seeded input (eval mode),
+    for a test to check that a prior reloads into the same function."""
+    generator = torch.Generator().manual_seed(0)
+    images = torch.rand(1, 3, 3, image_size, image_size, generator=generator)
+    was_training = backbone.training
+    backbone.eval()
+    with torch.no_grad():
+        layers, _ = backbone(images)
+    backbone.train(was_training)
+    last = layers[-1].double()
+    return {"input": f"torch.rand(1, 3, 3, {image_size}, {image_size}) from torch.Generator().manual_seed(0)",
+            "last_layer_shape": list(last.shape), "last_layer_mean": float(last.mean()),
+            "last_layer_abs_mean": float(last.abs().mean()), "last_layer_first": last.flatten()[:8].tolist()}
+
+
 class ExportPrior(Callback):
     """Write the pretrained weights in VGGT's checkpoint layout when training ends.
 
     ``path`` (default ``<default_root_dir>/prior.pt``) gets a plain state dict (tensors only, so
     ``torch.load(weights_only=True)`` reads it), written to a temporary file and renamed, and
-    only when every tensor is finite: a diverged run never replaces a good prior.
+    only when every tensor is finite: a diverged run never replaces a good prior. Beside it,
+    ``prior.json`` records how it was made (backbone arguments, steps, final losses, wall time)
+    and :func:`reference_output`, so a reload can be checked.
     """
 
     def __init__(self, path: Optional[str] = None) -> None:
         self.path = path
+        self._started: Optional[float] = None
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._started = time.time()
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if not trainer.is_global_zero or not isinstance(pl_module, GeometricPretrainModule):
@@ -175,5 +199,18 @@ class ExportPrior(Callback):
         torch.save(state, temporary)
         temporary.replace(path)
         size = sum(v.numel() * v.element_size() for v in state.values())
-        log.info("wrote the prior %s (%d tensors, %.1f MB)", path, len(state), size / 1e6)
+        hp = pl_module.hparams
+        image_size = int(hp.backbone_kwargs.get("img_size", 518)) if hp.backbone_kwargs else 518
+        record = {"backbone": hp.backbone, "backbone_kwargs": dict(hp.backbone_kwargs or {}),
+                  "steps": trainer.global_step,
+                  "wall_s": round(time.time() - self._started, 1) if self._started else None,
+                  "final_metrics": {k: float(v) for k, v in sorted(trainer.callback_metrics.items())
+                                    if v.numel() == 1},
+                  "parameters": {part: sum(v.numel() for k, v in state.items() if k.split(".", 1)[0] == part)
+                                 for part in PRIOR_PARTS},
+                  "reference_output": reference_output(pl_module.aggregator, image_size)}
+        side = path.with_suffix(".json")
+        side.with_name(side.name + ".tmp").write_text(json.dumps(record, indent=2, sort_keys=True))
+        side.with_name(side.name + ".tmp").replace(side)
+        log.info("wrote the prior %s (%d tensors, %.1f MB) and %s", path, len(state), size / 1e6, side)
 

@@ -82,6 +82,22 @@ def _listing(keys: Iterable[str]) -> str:
     return shown + (f", ... ({len(keys) - _LISTED} more)" if len(keys) > _LISTED else "")
 
 
+# Priors shipped inside the package (cadrecon/priors/NAME.pt, each with NAME.json recording how
+# it was made), named "cadrecon:NAME" so a config works from any working directory.
+SHIPPED_SCHEME = "cadrecon:"
+SHIPPED_DIR = Path(__file__).resolve().parents[2] / "priors"
+
+
+def shipped_prior(source: str) -> Path:
+    """The file of the shipped prior ``cadrecon:NAME``."""
+    name = source[len(SHIPPED_SCHEME):]
+    path = SHIPPED_DIR / f"{name}.pt"
+    if not name or "/" in name or not path.is_file():
+        known = ", ".join(SHIPPED_SCHEME + p.stem for p in sorted(SHIPPED_DIR.glob("*.pt"))) or "none"
+        raise FileNotFoundError(f"no shipped prior {source!r}; known: {known}")
+    return path
+
+
 def is_hub_id(source: str) -> bool:
     """``owner/name`` that is not an existing path and has no checkpoint file suffix."""
     return bool(_HUB_ID.match(source)) and not source.endswith(_CHECKPOINT_SUFFIXES) and not Path(source).exists()
@@ -184,7 +200,8 @@ def load_backbone_weights(
             1B backbone is never initialised just to be overwritten; every key must then be present.
         source: a checkpoint file (``.pt``/``.pth``/``.ckpt``/``.bin`` via ``torch.load(weights_only=True)``,
             or ``.safetensors``): a whole VGGT model, an aggregator-only state dict, or a Lightning
-            checkpoint; or a hub id such as ``"facebook/VGGT-1B"`` (its ``model.pt``, fetched only
+            checkpoint; a shipped prior ``cadrecon:NAME`` (``cadrecon pretrain``'s output, in
+            ``cadrecon/priors/``); or a hub id such as ``"facebook/VGGT-1B"`` (its ``model.pt``, fetched only
             because the id was given); or an already loaded state dict.
         strict: every module key must be loaded and no key under the prefix may be left over.
         prefix: the key prefix of the module's tensors; found automatically when None.
@@ -201,7 +218,10 @@ def load_backbone_weights(
         name, state = "<state dict>", _tensors(source, "<state dict>")
     else:
         text = os.fspath(source)
-        path = download_hub_checkpoint(text, timeout, cache_dir) if is_hub_id(text) else Path(text)
+        if text.startswith(SHIPPED_SCHEME):
+            path = shipped_prior(text)
+        else:
+            path = download_hub_checkpoint(text, timeout, cache_dir) if is_hub_id(text) else Path(text)
         name, state = str(path), read_state_dict(path)
 
     expected = module.state_dict()
