@@ -210,6 +210,19 @@ def test_config_validates_ranges_names_and_presets():
     assert SynthConfig.preset("default") == SynthConfig()
 
 
+@pytest.mark.parametrize("tuning, message", [
+    ({"tube_prob": 1.5}, "tube_prob = 1.5: need a probability"),
+    ({"boss_height": (1.5, 0.25)}, "boss_height .* need 0 < low <= high"),
+    ({"extension_heights": ()}, "extension_heights .* one or more positive values"),
+    ({"cuts": {"hole": 0.5, "pocket": 0.5, "slit": 0.0}}, r"cuts .* \(unknown: \['slit'\]\)"),
+    ({"profile_trims": {"chamfer": 0.5, "round": 0.4}}, "profile_trims .* summing to 1"),
+    ({"outline_fillet_draws": 9}, "outline_fillet_draws <= outline_draws"),
+])
+def test_config_validates_the_designers_tuning(tuning, message):
+    with pytest.raises(ValueError, match=message):
+        SynthConfig(**tuning)
+
+
 # ---------------------------------------------------------------------------- statistics
 def test_stats_count_the_reference_vectors(deepcad_fixtures: Path):
     paths = sorted((deepcad_fixtures / "reference" / "vec").glob("*.npy"))

@@ -1,5 +1,4 @@
-"""The kernel check every synthetic program passes before it is accepted.
-"""
+"""The kernel check every synthetic program passes before it is accepted."""
 
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
 """The designer: a base body with holes, then features placed on its faces (bosses, holes, pockets,
-notches, extensions, trims) until the drawn count is reached or nothing fits.
-"""
+notches, extensions, trims) until the drawn count is reached or nothing fits."""
 
 from __future__ import annotations
 
@@ -43,7 +42,7 @@ from cadrecon.cad.synth.outlines import OUTLINES
 
 class Designer(Layout):
     """Draws one design: the base body, then features until the target count is reached or no
-    feature fits (see the module docstring)."""
+    feature fits (see :mod:`cadrecon.cad.synth`)."""
 
     def add_holes(self, shape: Shape2D, name: str, count: int) -> Shape2D:
         """Up to ``count`` holes strictly inside ``shape``, none overlapping; returns the shape with
@@ -75,18 +74,18 @@ class Designer(Layout):
         center = inner.center
         reach = min(inner.width, inner.height) / 2 * math.sqrt(2)  # the incircle, inner is its square
         loops = list(shape.loops)
-        with_center = count == 1 or (count >= 3 and self.rng.random() < 0.5)
+        with_center = count == 1 or (count >= 3 and self.rng.random() < self.cfg.ring_center_prob)
         ring = count - int(with_center)  # a bolt circle of 2 or more holes
         central_r = 0.0
         if with_center:
-            scale = 0.3 if ring else self.uniform((0.3, 0.8))
+            scale = self.cfg.ring_center_scale if ring else self.uniform(self.cfg.center_hole_scale)
             central_r = self.snap(reach * scale)
             if central_r >= reach - self.clear:
                 return shape
             loops.append([_circle(center, central_r)])
         supports: list[Box] = []
         if ring >= 2:
-            hole_r = self.snap(reach * self.uniform((0.08, 0.16)))
+            hole_r = self.snap(reach * self.uniform(self.cfg.bolt_hole_scale))
             radius = self.tick((central_r + self.clear + hole_r + reach) / 2)
             chord = 2 * radius * math.sin(math.pi / ring)
             if radius - hole_r < central_r + self.clear or radius + hole_r > reach or chord < 2 * hole_r + self.clear:
@@ -112,9 +111,10 @@ class Designer(Layout):
             hole = self.feature_outline(inner, center=center)
             return Shape2D(loops + [hole.loops[0]], shape.outline, [], shape.sides) if hole else shape
         short = min(inner.width, inner.height)
-        corners = count >= 4 and inner.width > 0.3 * inner.height and inner.height > 0.3 * inner.width
+        squat = self.cfg.corner_holes_min_aspect
+        corners = count >= 4 and inner.width > squat * inner.height and inner.height > squat * inner.width
         if corners:
-            r = self.snap(short * self.uniform((0.08, 0.18)))
+            r = self.snap(short * self.uniform(self.cfg.corner_hole_scale))
             if 4 * r + self.clear > short:
                 return shape
             box = inner.shrunk(r)
@@ -129,7 +129,7 @@ class Designer(Layout):
             loops += [[_circle(p, r)] for p in points]
             return Shape2D(loops, shape.outline, [free] if free is not None else [], shape.sides)
         n = min(count, 4)
-        r = self.snap(short / 2 * self.uniform((0.3, 0.6)))
+        r = self.snap(short / 2 * self.uniform(self.cfg.row_hole_scale))
         length = inner.width if long_u else inner.height
         pitch = (length - 2 * r) / (n - 1) if n > 1 else 0.0
         if r <= 0 or pitch < 2 * r + self.clear:
@@ -147,7 +147,7 @@ class Designer(Layout):
             return Frame.encode(*_random_frame(self.rng))
         normal, x_axis = AXIS_FRAMES[name]
         in_plane = [np.array(a, dtype=float) for a in np.eye(3) if abs(np.dot(a, normal)) < 0.5]
-        if self.rng.random() < 0.3:  # another in-plane x axis (gamma code) than the standard one
+        if self.rng.random() < self.cfg.base_turn_prob:  # another in-plane x axis (gamma code) than the standard one
             x_axis = in_plane[int(self.rng.integers(2))] * float(self.rng.choice([-1.0, 1.0]))
         return Frame.encode(normal, x_axis)
 
@@ -159,8 +159,8 @@ class Designer(Layout):
         aspect = self.uniform(self.cfg.aspect)
         height = math.exp(self.uniform(tuple(math.log(t) for t in self.cfg.thickness)))  # log-uniform: plates
         extent_type = self.extent_type()
-        placements = ("centered", "corner", "centered_edge")
-        placement = placements[int(rng.choice(3, p=[0.6, 0.25, 0.15]))]
+        placements = tuple(self.cfg.base_placements)
+        placement = placements[int(rng.choice(len(placements), p=list(self.cfg.base_placements.values())))]
         # Relative footprint (major side 1) and the span it reaches from the origin.
         major, minor = 1.0, aspect
         reach_major = major / 2 if placement == "centered" else major
@@ -170,7 +170,7 @@ class Designer(Layout):
         elif extent_type == SYMMETRIC:
             reach_w = height / 2
         else:
-            split = float(rng.choice([0.5, 0.65, 0.8]))
+            split = float(rng.choice(self.cfg.two_sides_splits))
             reach_w = height * split
         scale = HALF_CUBE / max(reach_major, reach_minor, reach_w)
         if reach_w * scale >= HALF_CUBE - 1e-9:  # the height dominates: it reaches the cube exactly
@@ -183,7 +183,7 @@ class Designer(Layout):
             minor_len = self.snap(scale * minor, minimum=4)
         minor_len = min(minor_len, major_len)
         if extent_type == ONE_SIDE:
-            sign = -1.0 if rng.random() < 0.15 else 1.0
+            sign = -1.0 if rng.random() < self.cfg.base_flip_prob else 1.0
             e1, e2, w_lo, w_hi = sign * w_reach, 0.0, min(0.0, sign * w_reach), max(0.0, sign * w_reach)
         elif extent_type == SYMMETRIC:
             e1, e2, w_lo, w_hi = w_reach, 0.0, -w_reach, w_reach
@@ -192,7 +192,7 @@ class Designer(Layout):
             e1, e2 = (w_reach, other) if rng.random() < 0.5 else (other, w_reach)
             w_lo, w_hi = -e2, e1
         # The footprint box, the major side along u or v.
-        along_u = rng.random() < 0.6
+        along_u = rng.random() < self.cfg.base_along_u_prob
         sizes = (major_len, minor_len) if along_u else (minor_len, major_len)
         lows = []
         for k, size in enumerate(sizes):
@@ -200,7 +200,7 @@ class Designer(Layout):
             if placement == "centered" or (placement == "centered_edge" and is_major):
                 lows.append(-self.tick(size / 2) if not is_major else -size / 2)
             else:
-                lows.append(0.0 if rng.random() < 0.75 else -size)
+                lows.append(0.0 if rng.random() < self.cfg.base_from_origin_prob else -size)
         box = Box(lows[0], lows[1], lows[0] + sizes[0], lows[1] + sizes[1])
         name, shape = self.outline(self.cfg.outer_shapes, box)
         holes = int(rng.integers(self.cfg.holes[0], self.cfg.holes[1] + 1))
@@ -235,15 +235,15 @@ class Designer(Layout):
         shape = self.feature_outline(region)
         if shape is None:
             return False
-        if self.rng.random() < 0.25 and self.cfg.holes[1] > 0 and shape.supports:
+        if self.rng.random() < self.cfg.tube_prob and self.cfg.holes[1] > 0 and shape.supports:
             inner = shape.supports[0].shrunk(self.clear)
             if inner is not None and min(inner.width, inner.height) > 4 * TICK:
-                hole = self.feature_outline(inner, scale=self.uniform((0.4, 0.8)), center=inner.center)
+                hole = self.feature_outline(inner, scale=self.uniform(self.cfg.tube_hole_scale), center=inner.center)
                 if hole is not None:
                     shape = Shape2D(shape.loops + [hole.loops[0]], shape.outline, [], shape.sides)
         room = HALF_CUBE - face.sign * face.level
         size = max(shape.outline.width, shape.outline.height)
-        height = self.snap(size * self.uniform((0.25, 1.5)), minimum=2)
+        height = self.snap(size * self.uniform(self.cfg.boss_height), minimum=2)
         height = min(height, self.snap(room, minimum=0) if room > 0 else 0.0)
         if height < 2 * self.cfg.snap * TICK:
             return False
@@ -276,7 +276,7 @@ class Designer(Layout):
         if through:
             depth = face.through + self.clear
         else:
-            depth = self.snap(face.depth * self.uniform((0.25, 0.7)))
+            depth = self.snap(face.depth * self.uniform(self.cfg.pocket_depth))
             if depth > face.depth - self.clear:
                 return False
         plan = self.cut_spec(depth, slack, self.extent_type())
@@ -285,15 +285,16 @@ class Designer(Layout):
         extent_type, spec = plan[0], plan[1:]
         shapes = []
         room = self.target - len(self.steps)  # steps left to the drawn count
-        if through and room >= 2 and self.rng.random() < 0.3:
+        if through and room >= 2 and self.rng.random() < self.cfg.hole_pattern_prob:
             # A pattern of equal holes, one cut each (one profile per extrusion, as DeepCAD has them).
             count = int(self.rng.integers(2, min(room, 4) + 1))
-            r = self.snap(min(region.width, region.height) * self.uniform((0.08, 0.18)), minimum=1)
+            r = self.snap(min(region.width, region.height) * self.uniform(self.cfg.pattern_hole_scale), minimum=1)
             inner = region.shrunk(r)
             if inner is None:
                 return False
             points = inner.corners() if count == 4 else [
-                inner.center + (np.array([inner.width, 0]) if inner.width >= inner.height else np.array([0, inner.height]))
+                inner.center
+                + (np.array([inner.width, 0]) if inner.width >= inner.height else np.array([0, inner.height]))
                 * (k / (count - 1) - 0.5) for k in range(count)]
             points = [np.array([self.tick(c) for c in p]) for p in points]
             if min(np.linalg.norm(p - q) for i, p in enumerate(points) for q in points[i + 1:]) < 2 * r + self.clear:
@@ -330,11 +331,11 @@ class Designer(Layout):
         along_u = self.rng.random() < 0.5
         length = bounds.width if along_u else bounds.height
         across = bounds.height if along_u else bounds.width
-        width = self.snap(across * self.uniform((0.2, 0.45)), minimum=2)
-        if self.rng.random() < 0.5:  # a groove across the whole face
+        width = self.snap(across * self.uniform(self.cfg.notch_width), minimum=2)
+        if self.rng.random() < self.cfg.groove_prob:  # a groove across the whole face
             start, end = -over, length + over
         else:  # a notch into one edge
-            deep = self.snap(length * self.uniform((0.2, 0.4)), minimum=2)
+            deep = self.snap(length * self.uniform(self.cfg.notch_length), minimum=2)
             start, end = (length - deep, length + over) if self.rng.random() < 0.5 else (-over, deep)
         middle = self.tick(across / 2 + (self.rng.random() - 0.5) * (across - width - 2 * self.clear))
         lo = (bounds.u0, bounds.v0)
@@ -342,8 +343,8 @@ class Designer(Layout):
             box = Box(lo[0] + start, lo[1] + middle - width / 2, lo[0] + end, lo[1] + middle + width / 2)
         else:
             box = Box(lo[0] + middle - width / 2, lo[1] + start, lo[0] + middle + width / 2, lo[1] + end)
-        shape = OUTLINES["rectangle"](box.mapped(info[2]), 0.0, self.rng)
-        depth = self.snap(face.depth * self.uniform((0.25, 0.6)))
+        shape = OUTLINES["rectangle"](box.mapped(info[2]), 0.0, self.rng, self.cfg)
+        depth = self.snap(face.depth * self.uniform(self.cfg.notch_depth))
         if depth > face.depth - self.clear:
             return False
         plan = self.cut_spec(depth, self.slack(face.exact), self.extent_type())
@@ -364,15 +365,15 @@ class Designer(Layout):
         side = sides[int(self.rng.integers(len(sides)))]
         axis, sign = side.axis, side.sign
         room = HALF_CUBE - sign * side.level
-        length = min(self.snap(self.uniform((0.15, 0.6)) * HALF_CUBE), self.snap(room, minimum=0))
+        length = min(self.snap(self.uniform(self.cfg.extension_length) * HALF_CUBE), self.snap(room, minimum=0))
         if length < 2 * self.cfg.snap * TICK:
             return False
         lo, hi = side.region.u0, side.region.u1  # along the side
         span = hi - lo
-        if self.rng.random() < 0.5:
+        if self.rng.random() < self.cfg.extension_full_side_prob:
             a, b = lo, hi
         else:
-            part = self.snap(span * self.uniform((0.3, 0.7)), minimum=2)
+            part = self.snap(span * self.uniform(self.cfg.extension_part), minimum=2)
             if part >= span - 2 * self.clear:
                 a, b = lo, hi
             else:
@@ -384,10 +385,10 @@ class Designer(Layout):
             box = Box(min(near, far), a, max(near, far), b)
         else:
             box = Box(a, min(near, far), b, max(near, far))
-        shape = OUTLINES["rectangle"](box, 0.0, self.rng)
+        shape = OUTLINES["rectangle"](box, 0.0, self.rng, self.cfg)
         w_lo, w_hi = self.base_span
         base_height = w_hi - w_lo
-        height = self.snap(base_height * float(self.rng.choice([0.4, 0.6, 1.6, 2.5, 3.5])), minimum=2)
+        height = self.snap(base_height * float(self.rng.choice(self.cfg.extension_heights)), minimum=2)
         kind = self.extent_type()
         if w_lo < 0 < w_hi and kind == SYMMETRIC:
             e1 = min(self.snap(height / 2), HALF_CUBE)
@@ -434,7 +435,7 @@ class Designer(Layout):
         diagonal = float(np.hypot(*half))
         if diagonal - reach < 4 * self.clear:
             return False
-        radius = self.tick(reach + (diagonal - reach) * self.uniform((0.25, 0.7)))
+        radius = self.tick(reach + (diagonal - reach) * self.uniform(self.cfg.round_trim_reach))
         shape = Shape2D([[_circle(center, radius)]], Box.around(center, 2 * radius, 2 * radius), [], [])
         margin = self.clear
         extent_type = self.extent_type()
@@ -461,11 +462,11 @@ class Designer(Layout):
         margin = self.clear
         view = Box(lo[b_axis] - margin, lo[2] - margin, hi[b_axis] + margin, hi[2] + margin)
         body = Box(lo[b_axis], lo[2], hi[b_axis], hi[2])
-        top = self.rng.random() < 0.7
-        kind = self.rng.choice(["chamfer", "round", "arch"], p=[0.4, 0.4, 0.2])
-        size = self.snap(min(body.width, body.height) * self.uniform((0.2, 0.45)), minimum=2)
+        top = self.rng.random() < self.cfg.profile_trim_top_prob
+        kind = self.rng.choice(list(self.cfg.profile_trims), p=list(self.cfg.profile_trims.values()))
+        size = self.snap(min(body.width, body.height) * self.uniform(self.cfg.profile_trim_size), minimum=2)
         if kind == "arch":
-            rise = self.snap(body.height * self.uniform((0.15, 0.35)), minimum=2)
+            rise = self.snap(body.height * self.uniform(self.cfg.arch_rise), minimum=2)
             chord = view.width
             radius = (chord ** 2 / 4 + rise ** 2) / (2 * rise)
             apex = view.v1 if top else view.v0
@@ -515,11 +516,11 @@ class Designer(Layout):
         self.draw_base()
         self.target = int(self.rng.integers(self.cfg.n_extrusions[0], self.cfg.n_extrusions[1] + 1))
         tries = 0
-        while len(self.steps) < self.target and tries < 12:
+        while len(self.steps) < self.target and tries < self.cfg.feature_tries:
             tries += 1
             operation = BOOLEAN_CODES[_choice(self.rng, self.cfg.booleans)]
             if operation in (JOIN, NEW_BODY):
-                use_extension = self.base_sides and self.rng.random() < 0.35
+                use_extension = self.base_sides and self.rng.random() < self.cfg.extension_prob
                 if use_extension:
                     self.extension(operation)
                     continue
@@ -531,7 +532,7 @@ class Designer(Layout):
                 if not faces:
                     continue
                 face = faces[int(self.rng.integers(len(faces)))]
-                kind = self.rng.choice(["hole", "pocket", "notch"], p=[0.5, 0.3, 0.2])
+                kind = self.rng.choice(list(self.cfg.cuts), p=list(self.cfg.cuts.values()))
                 if kind == "notch" and face.bounds is not None:
                     self.notch(face)
                 else:

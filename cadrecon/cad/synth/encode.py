@@ -1,5 +1,4 @@
-"""A design -> its (N, 17) vector, through the representation's own json2vec path.
-"""
+"""A design -> its (N, 17) vector, through the representation's own json2vec path."""
 
 from __future__ import annotations
 

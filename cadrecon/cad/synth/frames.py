@@ -1,6 +1,5 @@
 """Sketch plane orientations as DeepCAD encodes them: a JSON-style frame and the axes its 8-bit codes
-decode to.
-"""
+decode to."""
 
 from __future__ import annotations
 

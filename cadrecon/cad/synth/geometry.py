@@ -1,6 +1,5 @@
 """Units of the design (one position code, the normalization cube) and the 2-D shapes its sketches are
-made of: boxes, outlines with their holes, supports and sides, and the curves drawn on them.
-"""
+made of: boxes, outlines with their holes, supports and sides, and the curves drawn on them."""
 
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
 """The state of a design being drawn (its steps, the faces where features may stand, its row budget) and
-the placement of sketch planes and extents on those faces.
-"""
+the placement of sketch planes and extents on those faces."""
 
 from __future__ import annotations
 
@@ -152,7 +151,8 @@ class Layout:
         outline = _loop_box(step.shape.loops[0])
         a, b = step.interval()
         rotation = step.frame.local_axes() @ self.base.local_axes().T  # rows: sketch axes in local coordinates
-        corners = np.array([[u, v, t] for u in (outline.u0, outline.u1) for v in (outline.v0, outline.v1) for t in (a, b)])
+        corners = np.array([[u, v, t] for u in (outline.u0, outline.u1) for v in (outline.v0, outline.v1)
+                            for t in (a, b)])
         points = step.origin + corners @ rotation
         return points.min(axis=0), points.max(axis=0)
 
@@ -160,12 +160,12 @@ class Layout:
     def outline(self, weights: dict[str, float], box: Box) -> tuple[str, Shape2D]:
         """A base outline filling ``box``: (name, shape). An outline that does not suit the box, or
         has too many curves once its corners are rounded, is drawn again (then without fillets)."""
-        for attempt in range(8):
+        for attempt in range(self.cfg.outline_draws):
             name = _choice(self.rng, weights)
             fillet = 0.0
-            if attempt < 4 and self.rng.random() < self.cfg.fillet_prob:
-                fillet = self.snap(min(box.width, box.height) * float(self.rng.choice([0.1, 0.2, 0.3])))
-            shape = OUTLINES[name](box, fillet, self.rng)
+            if attempt < self.cfg.outline_fillet_draws and self.rng.random() < self.cfg.fillet_prob:
+                fillet = self.snap(min(box.width, box.height) * float(self.rng.choice(self.cfg.outline_fillet_ratios)))
+            shape = OUTLINES[name](box, fillet, self.rng, self.cfg)
             if shape is not None and len(shape.loops[0]) <= self.cfg.max_curves_per_loop:
                 return name, shape
         raise ProgramRejected(f"no outline of {sorted(weights)} suits a {box.width:.3f} x {box.height:.3f} footprint")
@@ -181,19 +181,21 @@ class Layout:
             width = height = side
         else:
             width = self.snap(scale * region.width, minimum=2)
-            height = self.snap(scale * region.height * float(self.rng.choice([0.5, 0.75, 1.0])), minimum=2)
+            ratio = float(self.rng.choice(self.cfg.feature_height_ratios))
+            height = self.snap(scale * region.height * ratio, minimum=2)
         width, height = min(width, region.width), min(height, region.height)
         if min(width, height) < 2 * self.cfg.snap * TICK:
             return None
         if center is None:
             free = np.array([region.width - width, region.height - height])
-            offset = 0.0 if self.rng.random() < 0.6 else (self.rng.random(2) - 0.5) * free
+            offset = 0.0 if self.rng.random() < self.cfg.feature_centered_prob else (self.rng.random(2) - 0.5) * free
             center = region.center + offset
         center = np.array([self.tick(c) for c in center])
         box = Box.around(center, width, height)
         box = Box(max(box.u0, region.u0), max(box.v0, region.v0), min(box.u1, region.u1), min(box.v1, region.v1))
-        fillet = self.snap(min(width, height) * 0.2) if self.rng.random() < self.cfg.fillet_prob else 0.0
-        shape = OUTLINES[name](box, fillet, self.rng)
+        rounded = self.rng.random() < self.cfg.fillet_prob
+        fillet = self.snap(min(width, height) * self.cfg.feature_fillet_ratio) if rounded else 0.0
+        shape = OUTLINES[name](box, fillet, self.rng, self.cfg)
         if shape is None or len(shape.loops[0]) > self.cfg.max_curves_per_loop:
             return None
         return shape
