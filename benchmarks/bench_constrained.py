@@ -3,7 +3,7 @@
     python benchmarks/bench_constrained.py [--samples 200] [--build 30] [--out benchmarks/results/constrained.md]
 
 * speed: ms per program (60 positions) for several beam sizes, random logits N(0, 1);
-* validity: share of programs with no ``check_program`` violation, argmax vs constrained, on
+* validity: share of programs that ``grammar_violations`` finds nothing in, argmax vs constrained, on
   random logits at three scales;
 * recovery: logits whose clean argmax is one of the 7 DeepCAD reference programs (margin 3 on
   the right command and codes) plus N(0, sigma) noise, so that argmax decoding is often invalid;
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cadrecon.cad.constants import MAX_TOTAL_LEN
-from cadrecon.cad.constrained import argmax_decode, check_program, constrained_decode, truncate_at_eos
+from cadrecon.cad.constrained import argmax_decode, constrained_decode, grammar_violations, truncate_at_eos
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "deepcad" / "reference" / "vec"
 
@@ -43,7 +43,7 @@ def noisy_logits(program: np.ndarray, rng: np.random.Generator, sigma: float, ma
 
 
 def valid(vec: np.ndarray) -> bool:
-    return not check_program(vec)
+    return not grammar_violations(vec)
 
 
 def main() -> None:
@@ -52,7 +52,8 @@ def main() -> None:
     parser.add_argument("--build", type=int, default=30)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/constrained.md"))
     opts = parser.parse_args()
-    lines = [f"# Constrained decoding ({datetime.date.today()}, {platform.node()}, {platform.processor() or platform.machine()})",
+    machine = platform.processor() or platform.machine()
+    lines = [f"# Constrained decoding ({datetime.date.today()}, {platform.node()}, {machine})",
              "", f"`python benchmarks/bench_constrained.py --samples {opts.samples} --build {opts.build}`", ""]
 
     rng = np.random.default_rng(0)
@@ -104,7 +105,8 @@ def main() -> None:
     start = time.perf_counter()
     for _ in range(opts.build):
         c, a = random_logits(rng, 1.0)
-        for name, vec in (("argmax", truncate_at_eos(argmax_decode(c, a))), ("constrained", constrained_decode(c, a, 4))):
+        decoded = (("argmax", truncate_at_eos(argmax_decode(c, a))), ("constrained", constrained_decode(c, a, 4)))
+        for name, vec in decoded:
             try:
                 geometry = CADSequence.from_vector(vec).to_geometry()
             except CadError as exc:

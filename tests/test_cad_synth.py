@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, List, Tuple
 
 import numpy as np
 import pytest
@@ -17,10 +16,18 @@ from cadrecon.cad.mesh import BuildJob
 from cadrecon.cad.pool import WorkerPool
 from cadrecon.cad.sequence import CADSequence
 from cadrecon.cad.stats import format_stats, program_stats, read_vectors
-from cadrecon.cad.synth import (Frame, ProgramRejected, SynthConfig, check_program, generate_program,
-                                generate_programs, synthesize, synthesize_many)
+from cadrecon.cad.synth import (
+    Frame,
+    ProgramRejected,
+    SynthConfig,
+    check_buildable,
+    generate_program,
+    generate_programs,
+    synthesize,
+    synthesize_many,
+)
 
-Programs = List[Tuple[str, np.ndarray]]
+Programs = list[tuple[str, np.ndarray]]
 
 
 def vector_geometry(vec: np.ndarray):
@@ -83,7 +90,7 @@ def test_fifty_programs_are_canonical_and_within_deepcad_limits(fifty):
 
 @pytest.mark.slow
 def test_thousand_programs_seed_0_build_cover_and_round_trip():
-    """Each program is built with the kernel while it is generated (``check_program``: every
+    """Each program is built with the kernel while it is generated (``check_buildable``: every
     extrusion and boolean, one valid solid), so one that does not build would have been redrawn,
     or the generation would raise."""
     programs = list(synthesize_many(1000, seed=0, workers=2))
@@ -129,7 +136,7 @@ def test_incremental_check_builds_the_kernels_solid(fifty):
     from cadrecon.cad.kernel import build_solid, shape_volume
 
     for _, vec in fifty[:6]:
-        check = check_program(vec)
+        check = check_buildable(vec)
         built = build_solid(vector_geometry(vec))
         assert built.ok
         assert abs(shape_volume(built.shape)) == pytest.approx(check.volumes[-1], rel=1e-9)
@@ -145,7 +152,7 @@ def test_decoded_frames_follow_deepcads_quirks():
 
 
 # --------------------------------------------------------------- check: hand-made programs
-def rectangle_plate(size_code: int = 192, start_code: int = 32, e1_code: int = 160) -> List[List[int]]:
+def rectangle_plate(size_code: int = 192, start_code: int = 32, e1_code: int = 160) -> list[list[int]]:
     """A square plate from (start, start, 0), side s = size_code / 128, e1 = (e1_code - 128) / 128."""
     pad = [-1] * 11
     return [[4] + [-1] * 16, [0, 223, 128, -1, -1, -1] + pad, [0, 223, 223, -1, -1, -1] + pad,
@@ -153,7 +160,7 @@ def rectangle_plate(size_code: int = 192, start_code: int = 32, e1_code: int = 1
             [5, -1, -1, -1, -1, -1, 128, 128, 128, start_code, start_code, 128, size_code, e1_code, 128, 0, 0]]
 
 
-def cylinder(px: int, py: int, pz: int, e1: int, operation: int) -> List[List[int]]:
+def cylinder(px: int, py: int, pz: int, e1: int, operation: int) -> list[list[int]]:
     """A circle of radius 0.1 whose leftmost point is (px, py, pz) codes, extruded e1 along z."""
     return [[4] + [-1] * 16, [2, 176, 128, -1, -1, 48] + [-1] * 11,
             [5, -1, -1, -1, -1, -1, 128, 128, 128, px, py, pz, 26, e1, 128, operation, 0]]
@@ -164,7 +171,7 @@ EOS = [[3] + [-1] * 16]
 
 def test_check_accepts_a_plate_with_a_boss_and_a_hole():
     vec = np.array(rectangle_plate() + cylinder(115, 128, 160, 150, C.JOIN) + cylinder(64, 64, 120, 180, C.CUT) + EOS)
-    check = check_program(vec)
+    check = check_buildable(vec)
     assert len(check.volumes) == 3 and check.volumes[1] > check.volumes[0] > check.volumes[2]
 
 
@@ -176,7 +183,7 @@ def test_check_accepts_a_plate_with_a_boss_and_a_hole():
 ])
 def test_check_rejects_what_does_nothing_or_breaks_the_solid(program, reason):
     with pytest.raises(ProgramRejected, match=reason.replace("|", r"\|")):
-        check_program(np.array(program))
+        check_buildable(np.array(program))
 
 
 def test_check_rejects_a_non_canonical_vector():
@@ -186,14 +193,14 @@ def test_check_rejects_a_non_canonical_vector():
         row[1:3] = end
     vec = np.array(plate + EOS)
     with pytest.raises(ProgramRejected, match="not canonical"):
-        check_program(vec)
+        check_buildable(vec)
 
 
 def test_check_rejects_a_curve_of_zero_length():
     plate = rectangle_plate()
     plate.insert(2, list(plate[1]))  # a second line to the same end point draws nothing
     with pytest.raises(ProgramRejected, match="zero length"):
-        check_program(np.array(plate + EOS))
+        check_buildable(np.array(plate + EOS))
 
 
 def test_config_validates_ranges_names_and_presets():
@@ -259,7 +266,7 @@ def test_stats_table_sets_columns_side_by_side(fifty):
     broken = program_stats([np.array(EOS)])
     assert broken["invalid"] == 1 and broken["programs"] == 0
     text = format_stats([("synthetic", synthetic), ("broken", broken)])
-    lines: Dict[str, str] = {line.split("  ")[0].strip(): line for line in text.splitlines()[1:]}
+    lines: dict[str, str] = {line.split("  ")[0].strip(): line for line in text.splitlines()[1:]}
     assert lines["programs"].split()[-2:] == ["50", "0"]
     markdown = format_stats([("synthetic", synthetic)], markdown=True)
     assert markdown.splitlines()[0] == "| | synthetic |" and "| &nbsp;&nbsp;Circle |" in markdown

@@ -23,9 +23,9 @@ from cadrecon.cad.constants import (
 )
 from cadrecon.cad.constrained import (
     argmax_decode,
-    check_program,
     constrained_candidates,
     constrained_decode,
+    grammar_violations,
     most_buildable,
     truncate_at_eos,
 )
@@ -53,7 +53,7 @@ def logits_with_argmax(program: np.ndarray, seed: int, length: int = MAX_TOTAL_L
 
 
 def rule_names(vec: np.ndarray) -> list[str]:
-    return [v.rule for v in check_program(vec)]
+    return [v.rule for v in grammar_violations(vec)]
 
 
 def row(cmd: int, **args: int) -> np.ndarray:
@@ -87,7 +87,7 @@ def flat_program() -> np.ndarray:
 
 @pytest.mark.parametrize("sample_id", REFERENCE_IDS)
 def test_reference_programs_are_valid(deepcad_fixtures: Path, sample_id: str) -> None:
-    assert check_program(reference(deepcad_fixtures, sample_id)) == []
+    assert grammar_violations(reference(deepcad_fixtures, sample_id)) == []
 
 
 BROKEN = {
@@ -122,11 +122,11 @@ def test_checker_names_the_broken_rule(rule: str) -> None:
 def test_checker_accepts_boundary_cases() -> None:
     arc_line = [row(ARC_IDX, x=200, y=128, alpha=128, f=1), row(LINE_IDX, x=128, y=128)]
     two_sided = ext(e1=128, e2=100, u=2)
-    assert check_program(program(SOL, *arc_line, two_sided, EOS)) == []
+    assert grammar_violations(program(SOL, *arc_line, two_sided, EOS)) == []
     fourteen = [row(LINE_IDX, x=100 + i, y=100 + i % 2 * 9) for i in range(14)]
-    assert check_program(program(SOL, *fourteen, ext(), EOS)) == []
-    assert check_program(program(*[SOL, CIRCLE] * 6, ext(), EOS)) == []
-    assert check_program(program(*[SOL, CIRCLE, ext(b=1)] * 10, EOS)) == []
+    assert grammar_violations(program(SOL, *fourteen, ext(), EOS)) == []
+    assert grammar_violations(program(*[SOL, CIRCLE] * 6, ext(), EOS)) == []
+    assert grammar_violations(program(*[SOL, CIRCLE, ext(b=1)] * 10, EOS)) == []
 
 
 def test_checker_rejects_bad_shapes() -> None:
@@ -155,8 +155,8 @@ def test_random_logits_always_give_valid_programs(beam_size: int) -> None:
     for seed in range(40):
         cmd, args = random_logits(seed, scale=(0.1, 1.0, 10.0)[seed % 3])
         out = constrained_decode(cmd, args, beam_size=beam_size)
-        assert check_program(out) == [], (seed, check_program(out))
-        argmax_valid += not check_program(truncate_at_eos(argmax_decode(cmd, args)))
+        assert grammar_violations(out) == [], (seed, grammar_violations(out))
+        argmax_valid += not grammar_violations(truncate_at_eos(argmax_decode(cmd, args)))
     assert argmax_valid == 0  # the test is not vacuous: argmax decoding fails on all of them
 
 
@@ -183,7 +183,7 @@ def peaked(length: int, command: int, **args: int) -> tuple[np.ndarray, np.ndarr
 def test_adversarial_logits_give_valid_programs(case: dict, length: int) -> None:
     cmd, args = peaked(length, **case)
     out = constrained_decode(cmd, args, beam_size=2)
-    assert check_program(out) == [], check_program(out)
+    assert grammar_violations(out) == [], grammar_violations(out)
     assert len(out) <= length
 
 
@@ -204,7 +204,7 @@ def test_beam_search_finds_a_cheaper_repair_than_greedy() -> None:
     cmd[2, LINE_IDX] = cmd[2, ARC_IDX] + 0.1  # line barely ahead of the arc at row 2
     greedy = constrained_decode(cmd, args, beam_size=1)
     beam = constrained_decode(cmd, args, beam_size=4)
-    assert check_program(greedy) == [] and check_program(beam) == []
+    assert grammar_violations(greedy) == [] and grammar_violations(beam) == []
     assert np.array_equal(beam, target)
     assert not np.array_equal(greedy, target)
 
@@ -220,7 +220,7 @@ def test_beam_search_moves_an_end_point_off_the_loop_start() -> None:
     assert "loop_not_closed" in rule_names(truncate_at_eos(argmax_decode(cmd, args)))
     assert np.array_equal(constrained_decode(cmd, args, beam_size=2), target)
     greedy = constrained_decode(cmd, args, beam_size=1)
-    assert check_program(greedy) == [] and len(greedy) > len(target)
+    assert grammar_violations(greedy) == [] and len(greedy) > len(target)
 
 
 def test_argument_rules_take_the_next_best_code() -> None:
@@ -252,8 +252,8 @@ def test_tied_logits_still_avoid_zero_length_curves() -> None:
 def test_accepts_torch_tensors_and_checks_inputs() -> None:
     cmd, args = random_logits(0, 1.0)
     out = constrained_decode(torch.from_numpy(cmd).to(torch.bfloat16), torch.from_numpy(args).float())
-    assert out.dtype == np.int64 and check_program(out) == []
-    assert check_program(torch.from_numpy(out)) == []
+    assert out.dtype == np.int64 and grammar_violations(out) == []
+    assert grammar_violations(torch.from_numpy(out)) == []
     with pytest.raises(ValueError, match="argument logits"):
         constrained_decode(cmd, args[:, :8])
     with pytest.raises(ValueError, match="cannot hold"):
@@ -302,7 +302,7 @@ def test_the_beam_offers_grammatical_candidates_best_first() -> None:
     candidates = constrained_candidates(cmd, args, beam_size=4)
     assert 1 < len(candidates) <= 4
     np.testing.assert_array_equal(candidates[0], constrained_decode(cmd, args, beam_size=4))
-    assert all(check_program(c) == [] for c in candidates)
+    assert all(grammar_violations(c) == [] for c in candidates)
 
 
 def test_the_kernel_picks_the_most_probable_valid_solid() -> None:
@@ -310,7 +310,7 @@ def test_the_kernel_picks_the_most_probable_valid_solid() -> None:
 
     flat = flat_program()
     solid = program(SOL, *TRIANGLE, ext(), EOS)
-    assert check_program(flat) == [] == check_program(solid)
+    assert grammar_violations(flat) == [] == grammar_violations(solid)
     with WorkerPool(workers=1, timeout_s=30) as pool:
         chosen = most_buildable([[flat, solid], [solid, flat], [flat]], pool)
     for picked, expected in zip(chosen, [solid, solid, flat]):
@@ -324,7 +324,7 @@ def test_a_program_that_cuts_everything_away_ranks_below_an_invalid_solid() -> N
 
     flat = flat_program()  # one invalid solid
     emptied = program(SOL, *TRIANGLE, ext(), SOL, *TRIANGLE, ext(b=CUT), EOS)  # the cut removes the body
-    assert check_program(emptied) == []
+    assert grammar_violations(emptied) == []
     built = BuildJob(n_points=0, require_valid=False, convert=vector_geometry)(("emptied", emptied))
     assert built.n_solids == 0  # built without an error: nothing to sample or export
     with WorkerPool(workers=1, timeout_s=30) as pool:

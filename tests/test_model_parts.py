@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cadrecon.cad.constants import ARG_NAMES, ARGS_DIM, CMD_ARGS_MASK, EOS_IDX, EOS_VEC, EXT_IDX, MAX_TOTAL_LEN
-from cadrecon.cad.constrained import check_program, constrained_decode
+from cadrecon.cad.constrained import constrained_decode, grammar_violations
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
 from cadrecon.models.camera import (
@@ -242,7 +242,8 @@ def test_loss_set_weights_and_switches_heads(deepcad_fixtures: Path) -> None:
                   camera_pred=target + 0.1, camera_target=target, camera_valid=torch.ones(1, 2, dtype=torch.bool))
     out = LossSet()(**inputs)
     assert float(out["loss"]) == pytest.approx(float(out["cad/total"] + out["camera/total"]))
-    weighted = LossSet([{"name": "cad", "init_args": {"args_weight": 1.0}}, {"name": "camera", "weight": 0.5}])(**inputs)
+    terms = [{"name": "cad", "init_args": {"args_weight": 1.0}}, {"name": "camera", "weight": 0.5}]
+    weighted = LossSet(terms)(**inputs)
     assert float(weighted["cad/total"]) == pytest.approx(float(out["cad/command"] + out["cad/args"]))
     assert float(weighted["loss"]) == pytest.approx(float(weighted["cad/total"] + 0.5 * out["camera/total"]))
     cad_only = {k: v for k, v in inputs.items() if not k.startswith("camera")}
@@ -366,7 +367,7 @@ def test_tiny_decoder_overfits_four_programs(deepcad_fixtures: Path) -> None:
     assert command_acc == 1.0 and args_acc >= 0.95, (step, command_acc, args_acc)
     for b, sample_id in enumerate(ids):
         program = constrained_decode(out.command_logits[b], out.args_logits[b])
-        assert check_program(program) == []
+        assert grammar_violations(program) == []
         assert len(program) == int(positions[b].sum())
         assert (program[:, 0] == cad[b, : len(program), 0].numpy()).all()
 

@@ -6,7 +6,7 @@ the 6 commands and one over the 256 codes of every argument. Plain argmax decodi
 outside a loop, a sketch without an extrusion, a circle sharing a loop, a loop that cannot close.
 :func:`constrained_decode` instead walks a small automaton of the grammar and keeps, at every
 position, only the commands and codes that still lead to a complete valid program within the
-row budget, so every output passes :func:`check_program`. Where the argmax program is already
+row budget, so every output passes :func:`grammar_violations`. Where the argmax program is already
 valid it is returned unchanged.
 
 Grammar (``cadlib``'s vector layout, deepcad-format.md §2)::
@@ -29,8 +29,9 @@ codes lie in 0..255 with arc sweep ``alpha >= 1`` (DeepCAD's ``max(..., 1)``), a
 collapse the profile), ``b in 0..3``, ``u in 0..2``; the first extrusion adds material (new body or
 join, ``b in {0, 1}``: DeepCAD builds the first extrusion as the body whatever its ``b``, and its
 data has first extrusions that are joins, e.g. 00000073 whose new-body extrude has no profiles;
-a first cut or intersection has nothing to act on); an extrusion has non-zero extent (``e1`` code 128 is distance 0: one-sided and symmetric need
-``e1 != 128``, two-sided needs ``e1`` or ``e2 != 128``).
+a first cut or intersection has nothing to act on); an extrusion has non-zero extent (``e1`` code
+128 is distance 0: one-sided and symmetric need ``e1 != 128``, two-sided needs ``e1`` or
+``e2 != 128``).
 
 What remains is geometry (self-intersecting loops, collinear polygons, booleans with nothing left),
 which only the kernel can judge.
@@ -47,9 +48,10 @@ the maximum, so it is never displaced.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import Enum
-from typing import Any, List, Optional, Sequence, Tuple
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +101,7 @@ _USED = CMD_ARGS_MASK.astype(bool)  # (6, 16)
 _CURVES = (LINE_IDX, ARC_IDX)
 
 
-def _end_point(row: np.ndarray) -> Tuple[int, int]:
+def _end_point(row: np.ndarray) -> tuple[int, int]:
     """(x, y) of a row: a line's or arc's end point."""
     return int(row[1 + X]), int(row[1 + Y])
 
@@ -109,7 +111,7 @@ class Violation:
     """One broken rule of a program: ``rule`` is a stable identifier, ``row`` the 0-based row."""
 
     rule: str
-    row: Optional[int]
+    row: int | None
     detail: str
 
     def __str__(self) -> str:
@@ -134,8 +136,8 @@ class GrammarState:
     n_loops: int = 0  # loops of the current sketch
     n_curves: int = 0  # curves of the current line/arc loop
     has_arc: bool = False
-    first_end: Optional[Tuple[int, int]] = None  # e_1 of the current line/arc loop
-    last_end: Optional[Tuple[int, int]] = None  # e_k
+    first_end: tuple[int, int] | None = None  # e_1 of the current line/arc loop
+    last_end: tuple[int, int] | None = None  # e_k
 
     def loop_closes(self) -> bool:
         """The current loop may end here (see the module docstring on closure)."""
@@ -146,7 +148,7 @@ class GrammarState:
         minimum = MIN_CURVES_WITH_ARC if self.has_arc else MIN_CURVES_LINES_ONLY
         return self.n_curves >= minimum and self.first_end != self.last_end
 
-    def command_rule(self, command: int) -> Optional[str]:
+    def command_rule(self, command: int) -> str | None:
         """None if ``command`` may come next, else the rule it would break."""
         phase = self.phase
         if phase is Phase.FINISHED:
@@ -173,7 +175,7 @@ class GrammarState:
             return "too_many_loops"
         return None
 
-    def advance(self, command: int, end_point: Tuple[int, int]) -> "GrammarState":
+    def advance(self, command: int, end_point: tuple[int, int]) -> GrammarState:
         """The state after an allowed ``command``; ``end_point`` = its (x, y) (curves only)."""
         if command == SOL_IDX:
             n_loops = 1 if self.phase is Phase.BETWEEN_SKETCHES else self.n_loops + 1
@@ -219,12 +221,12 @@ def _as_array(x: Any) -> np.ndarray:
     return np.asarray(x)
 
 
-def _row_argument_violations(row: np.ndarray, index: int, first_extrusion: bool) -> List[Violation]:
+def _row_argument_violations(row: np.ndarray, index: int, first_extrusion: bool) -> list[Violation]:
     """Argument rules of one row whose command is known to be valid."""
     command = int(row[0])
     args = row[1:]
     name = ALL_COMMANDS[command]
-    found: List[Violation] = []
+    found: list[Violation] = []
     unused = np.flatnonzero(~_USED[command] & (args != PAD_VAL))
     if unused.size:
         names = ", ".join(ARG_NAMES[i] for i in unused)
@@ -248,7 +250,7 @@ def _zero_extent(u: int, e1: int, e2: int) -> bool:
     return e1 == ZERO_EXTENT_CODE
 
 
-def check_program(vec: Any) -> List[Violation]:
+def grammar_violations(vec: Any) -> list[Violation]:
     """Every grammar or limit rule an unpadded program (N, 17) breaks; empty means valid.
 
     ``vec`` is DeepCAD's stored form: integer rows, the last one the only EOS, N <= 60. Rules
@@ -264,10 +266,10 @@ def check_program(vec: Any) -> List[Violation]:
         return [Violation("shape", None, f"expected (N, {ROW_WIDTH}) with N >= 1, got {vec.shape}")]
     if not np.issubdtype(vec.dtype, np.integer):
         return [Violation("dtype", None, f"expected integer codes, got {vec.dtype}")]
-    found: List[Violation] = []
+    found: list[Violation] = []
     if len(vec) > MAX_TOTAL_LEN:
         found.append(Violation("too_long", None, f"{len(vec)} rows, at most {MAX_TOTAL_LEN}"))
-    state: Optional[GrammarState] = GrammarState()
+    state: GrammarState | None = GrammarState()
     n_extrusions = 0
     for index, row in enumerate(vec):
         command = int(row[0])
@@ -377,8 +379,8 @@ class _RowTables:
         u = score.argmax(0)  # (L,)
         return np.stack([u, chosen_e1[u, positions], chosen_e2[u, positions]])
 
-    def row(self, j: int, command: int, first_extrusion: bool, forbidden: Sequence[Tuple[int, int]]
-            ) -> Tuple[np.ndarray, float]:
+    def row(self, j: int, command: int, first_extrusion: bool, forbidden: Sequence[tuple[int, int]]
+            ) -> tuple[np.ndarray, float]:
         """The best row (17,) for ``command`` at position j and its argument regret (<= 0)."""
         if command == EXT_IDX and first_extrusion:
             return self.first_ext_rows[j], self.first_ext_regret[j]
@@ -395,11 +397,11 @@ class _RowTables:
 class _Beam:
     state: GrammarState
     score: float  # total regret so far (<= 0)
-    rows: Tuple[np.ndarray, ...]
+    rows: tuple[np.ndarray, ...]
 
 
-def _expand(beam: _Beam, j: int, budget: int, commands_by_probability: List[int], command_regret: List[float],
-            tables: _RowTables) -> List[_Beam]:
+def _expand(beam: _Beam, j: int, budget: int, commands_by_probability: list[int], command_regret: list[float],
+            tables: _RowTables) -> list[_Beam]:
     """Every allowed continuation of ``beam`` at position j that can still finish in ``budget`` rows."""
     state = beam.state
     first_extrusion = state.n_extrusions == 0
@@ -423,14 +425,14 @@ def _expand(beam: _Beam, j: int, budget: int, commands_by_probability: List[int]
 def constrained_decode(command_logits: Any, args_logits: Any, beam_size: int = 8) -> np.ndarray:
     """(L, 6) command and (L, 16, 256) argument logits -> a valid unpadded program (N, 17) int64.
 
-    N <= min(L, MAX_TOTAL_LEN), the last row is the only EOS, and :func:`check_program` finds
+    N <= min(L, MAX_TOTAL_LEN), the last row is the only EOS, and :func:`grammar_violations` finds
     nothing. ``beam_size=1`` is greedy. Accepts numpy arrays or torch tensors (one sample; loop
     over a batch).
     """
     return constrained_candidates(command_logits, args_logits, beam_size)[0]
 
 
-def constrained_candidates(command_logits: Any, args_logits: Any, beam_size: int = 8) -> List[np.ndarray]:
+def constrained_candidates(command_logits: Any, args_logits: Any, beam_size: int = 8) -> list[np.ndarray]:
     """The finished programs of the final beam, most probable first (the first is
     :func:`constrained_decode`'s); each one satisfies the grammar. Up to ``beam_size`` of them."""
     cmd = _as_array(command_logits)
@@ -452,7 +454,7 @@ def constrained_candidates(command_logits: Any, args_logits: Any, beam_size: int
     tables = _RowTables(args[:budget])
     beams = [_Beam(GrammarState(), 0.0, ())]
     for j in range(budget):
-        candidates: List[_Beam] = []
+        candidates: list[_Beam] = []
         for beam in beams:
             if beam.state.phase is Phase.FINISHED:
                 candidates.append(beam)
@@ -467,7 +469,7 @@ def constrained_candidates(command_logits: Any, args_logits: Any, beam_size: int
     return [np.stack(b.rows) for b in beams]
 
 
-def most_buildable(candidates: Sequence[Sequence[np.ndarray]], pool: Any) -> List[np.ndarray]:
+def most_buildable(candidates: Sequence[Sequence[np.ndarray]], pool: Any) -> list[np.ndarray]:
     """Per sample, the first of its candidate programs (most probable first) that the kernel
     builds into one valid solid with closed wires; failing that the first that builds into
     something with a solid in it (invalid or several solids: it can still be sampled and

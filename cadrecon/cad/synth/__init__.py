@@ -12,7 +12,7 @@ One program is drawn, encoded and checked like this::
                 the kernel: every extrusion valid, one solid after every boolean, each extrusion
                 changing the volume the way its boolean should (a join adds, a cut or an
                 intersect removes), the final solid BRepCheck-valid and filling DeepCAD's
-                normalized frame (``check_program``)
+                normalized frame (``check_buildable``)
 
 A draw that fails its check is redrawn from the next attempt's seed, so a program depends on
 (seed, index) alone: ``np.random.default_rng([seed, index, attempt])``, whatever the number of
@@ -41,7 +41,13 @@ import numpy as np
 
 from cadrecon.cad.errors import CadError
 from cadrecon.cad.sequence import CADSequence
-from cadrecon.cad.synth.check import EXTREME_TOLERANCE, MIN_BODY_VOLUME, MIN_FEATURE_VOLUME, ProgramCheck, check_program
+from cadrecon.cad.synth.check import (
+    EXTREME_TOLERANCE,
+    MIN_BODY_VOLUME,
+    MIN_FEATURE_VOLUME,
+    ProgramCheck,
+    check_buildable,
+)
 from cadrecon.cad.synth.config import (
     AXIS_FRAMES,
     BOOLEAN_CODES,
@@ -60,7 +66,7 @@ from cadrecon.cad.synth.outlines import OUTLINES
 __all__ = [
     "AXIS_FRAMES", "BOOLEAN_CODES", "EXTENT_CODES", "EXTREME_TOLERANCE", "HALF_CUBE", "MAX_EXTENT", "MIN_BODY_VOLUME",
     "MIN_FEATURE_VOLUME", "OUTLINES", "PLANE_CHOICES", "PRESETS", "TICK", "Box", "Entropy", "Frame", "ProgramCheck",
-    "ProgramRejected", "Shape2D", "Side", "SynthConfig", "SynthProgram", "check_program", "draw_program",
+    "ProgramRejected", "Shape2D", "Side", "SynthConfig", "SynthProgram", "check_buildable", "draw_program",
     "generate_program", "generate_programs", "program_id", "synthesize", "synthesize_many",
 ]
 
@@ -92,7 +98,7 @@ def draw_program(rng: np.random.Generator, config: SynthConfig) -> tuple[np.ndar
     designer = Designer(rng, config)
     steps = designer.draw()
     vec = encode_design(steps, designer.base)
-    check_program(vec)
+    check_buildable(vec)
     return vec, [step.feature for step in steps]
 
 

@@ -38,7 +38,7 @@ def _bounding_box(shape) -> np.ndarray:
     return np.array(box.Get()).reshape(2, 3)
 
 
-def check_program(vec: np.ndarray) -> ProgramCheck:
+def check_buildable(vec: np.ndarray) -> ProgramCheck:
     """Decode ``vec`` and require what a synthetic program promises, else ProgramRejected.
 
     * decoding and re-encoding gives ``vec`` back (it is canonical), and no curve has shrunk to
