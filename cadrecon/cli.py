@@ -13,25 +13,26 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from typing import Dict, List, Optional
 
 from cadrecon.logs import log_to_stderr
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 # group -> (module exposing register(subparsers), one-line summary)
-TOOL_GROUPS: Dict[str, tuple[str, str]] = {
+TOOL_GROUPS: dict[str, tuple[str, str]] = {
     "cad": ("cadrecon.cad.commands", "CAD programs: vectorize DeepCAD json, build solids, synthesize, statistics"),
+    "render": ("cadrecon.render.commands", "pictures of CAD programs: previews"),
     "data": ("cadrecon.data.commands", "benchmark shards: build, merge manifests"),
     "eval": ("cadrecon.eval.commands", "DeepCAD-protocol evaluation of result folders"),
 }
 
 
 # single commands with their own parser: name -> (module exposing main(argv), summary)
-LEAF_COMMANDS: Dict[str, tuple[str, str]] = {
+LEAF_COMMANDS: dict[str, tuple[str, str]] = {
     "quickstart": ("cadrecon.quickstart", "the main job on the embedded synthetic benchmark, end to end"),
     "sweep": ("cadrecon.sweep", "run every variant of one ablation table (ablations/*.yaml), or print/queue them"),
-    "report": ("cadrecon.eval.report_command", "the paper's tables, plots and a gallery from sweep folders (md + html)"),
+    "report": ("cadrecon.eval.report_command",
+               "the paper's tables, plots and a gallery from sweep folders (md + html)"),
     "reconstruct": ("cadrecon.reconstruct.pipeline", "your own object from images or a video -> program, STEP, STL"),
 }
 
@@ -53,14 +54,14 @@ def build_group_parser(group: str) -> argparse.ArgumentParser:
     return parser
 
 
-def run_group(group: str, argv: List[str]) -> object:
+def run_group(group: str, argv: list[str]) -> object:
     options = vars(build_group_parser(group).parse_args(argv))
     options.pop("command", None)
     run = options.pop("run")
     return run(**options)
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())

@@ -273,11 +273,11 @@ def test_stats_table_sets_columns_side_by_side(fifty):
 
 
 # ----------------------------------------------------------------------------------- CLI
-def test_synth_command_writes_vectors_report_and_previews(tmp_path: Path, capsys):
+def test_synth_command_writes_vectors_and_report(tmp_path: Path, capsys):
     from cadrecon.cli import main
 
     main(["cad", "synth", "-n", "3", "--seed", "2", "-o", str(tmp_path), "--preset", "quickstart",
-          "--workers", "1", "--previews", "1"])
+          "--workers", "1"])
     expected = dict(generate_programs(3, seed=2, config=SynthConfig.preset("quickstart")))
     for data_id, vec in expected.items():
         assert np.array_equal(np.load(tmp_path / f"{data_id.split('/')[-1]}.npy"), vec)
@@ -286,12 +286,6 @@ def test_synth_command_writes_vectors_report_and_previews(tmp_path: Path, capsys
                                                 for e in report.values())
     summary = json.loads((tmp_path / "synth.json").read_text())
     assert summary["config"]["snap"] == 8 and summary["stats"]["programs"] == 3
-    previews = list((tmp_path / "previews").glob("*.png"))
-    assert len(previews) == 1
-    from PIL import Image
-
-    image = np.asarray(Image.open(previews[0]))
-    assert image.shape == (256, 512, 3) and (image < 250).any()  # two views, something drawn
     assert "extrusions per program" in capsys.readouterr().out
     # the folder builds as it is: its reports are not taken for programs
     main(["cad", "build", str(tmp_path), "-o", str(tmp_path / "built"), "--format", "step", "--workers", "1"])

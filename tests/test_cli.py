@@ -11,7 +11,7 @@ from cadrecon.cli import main
 def test_usage_lists_every_command(capsys) -> None:
     main([])
     usage = capsys.readouterr().out
-    for command in ("fit", "test", "cad", "data", "eval", "quickstart", "sweep", "report", "reconstruct"):
+    for command in ("fit", "test", "cad", "render", "data", "eval", "quickstart", "sweep", "report", "reconstruct"):
         assert f"  {command}" in usage
 
 

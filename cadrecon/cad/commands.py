@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -27,17 +27,17 @@ _NOT_PROGRAMS = (REPORT_NAME, SYNTH_SUMMARY_NAME, "manifest.json")
 BUILD_SUFFIXES = (".json",) + VECTOR_SUFFIXES
 POINTS_SUFFIX = "_points.ply"  # surface samples: DeepCAD's point-cloud PLY (float32 vertices)
 
-Report = Dict[str, Dict[str, object]]
+Report = dict[str, dict[str, object]]
 
 
-def find_sources(src: Iterable[str], suffixes: Sequence[str]) -> List[Path]:
+def find_sources(src: Iterable[str], suffixes: Sequence[str]) -> list[Path]:
     """Files named in ``src`` plus, for each folder, every file below it with one of ``suffixes``
     (except the reports cadrecon writes beside programs, ``_NOT_PROGRAMS``).
 
     Sorted per argument, duplicates dropped; a path that does not exist is an error up front
     (a typo should not produce an empty report).
     """
-    found: List[Path] = []
+    found: list[Path] = []
     for entry in src:
         path = Path(entry)
         if path.is_dir():
@@ -56,11 +56,11 @@ def _progress(items: Iterable, total: int, what: str) -> Iterable:
     return tqdm(items, total=total, desc=what, unit="model", file=sys.stderr, disable=total < 2)
 
 
-def _entry(status: str, reason: Optional[str] = None, **extra: object) -> Dict[str, object]:
+def _entry(status: str, reason: str | None = None, **extra: object) -> dict[str, object]:
     return {"status": status, "reason": reason, **extra}
 
 
-def _error_entry(error: Exception) -> Dict[str, object]:
+def _error_entry(error: Exception) -> dict[str, object]:
     """A CadError keeps its status; anything else is a failure of this one model."""
     if isinstance(error, CadError):
         return _entry(error.status, error.reason, error=type(error).__name__)
@@ -73,13 +73,13 @@ def _write_report(out: Path, report: Report) -> None:
 
 
 def _summary(report: Report) -> str:
-    counts: Dict[str, int] = {}
+    counts: dict[str, int] = {}
     for entry in report.values():
         counts[str(entry["status"])] = counts.get(str(entry["status"]), 0) + 1
     return ", ".join(f"{n} {status}" for status, n in sorted(counts.items())) or "nothing to do"
 
 
-def vectorize(src: List[str], out: str) -> Report:
+def vectorize(src: list[str], out: str) -> Report:
     """DeepCAD ``cad_json`` files -> ``OUT/<id>.npy`` (int64 (N, 17), unpadded, as json2vec).
 
     SRC: json files or folders (searched recursively for ``*.json``). Models beyond DeepCAD's
@@ -89,7 +89,7 @@ def vectorize(src: List[str], out: str) -> Report:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = find_sources(src, (".json",))
     report: Report = {}
-    written: Dict[str, str] = {}
+    written: dict[str, str] = {}
     for path in _progress(paths, len(paths), "vectorize"):
         data_id = deepcad_id(path)
         name = id_file_name(data_id)
@@ -117,7 +117,7 @@ def read_program(path: str) -> ProgramGeom:
     return CADSequence.from_vector(read_vector_file(path), source=path).to_geometry()
 
 
-def export_formats(text: str) -> Tuple[str, ...]:
+def export_formats(text: str) -> tuple[str, ...]:
     """``"step,stl"`` -> ("step", "stl"); ValueError naming an unknown format."""
     from cadrecon.cad.mesh import WRITERS
 
@@ -150,7 +150,7 @@ def _non_negative(text: str) -> int:
     return value
 
 
-def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 0, seed: int = 0,
+def build(src: list[str], out: str, format: str = "step,stl,ply", points: int = 0, seed: int = 0,
           workers: int = 2, timeout: float = 60.0) -> Report:
     """Solids from DeepCAD json (unquantized), .npy or .h5 vectors -> ``OUT/<id>.<format>``.
 
@@ -173,8 +173,8 @@ def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 
                    convert=read_program)
 
     report: Report = {}
-    tasks: List[Tuple[str, str]] = []  # (output name, source path)
-    ids: Dict[str, str] = {}  # output name -> DeepCAD id
+    tasks: list[tuple[str, str]] = []  # (output name, source path)
+    ids: dict[str, str] = {}  # output name -> DeepCAD id
     for path in find_sources(src, BUILD_SUFFIXES):
         data_id = deepcad_id(path)
         name = id_file_name(data_id)
@@ -203,33 +203,6 @@ def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 
     return report
 
 
-def _write_previews(programs: Sequence[Tuple[str, np.ndarray]], folder: Path, size: int = 256) -> str:
-    """``folder/<name>.png``: two shaded views (from above and from below) of each program's solid;
-    returns the renderer used (EGL, or the ray caster where EGL is missing)."""
-    from PIL import Image
-
-    from cadrecon.cad.kernel import build_solid
-    from cadrecon.cad.mesh import FINE_TESSELLATION, tessellate
-    from cadrecon.render import build_renderer
-    from cadrecon.render.cameras import bounding_sphere, intrinsics_from_fov, look_at
-
-    folder.mkdir(parents=True, exist_ok=True)
-    renderer = build_renderer("egl")
-    fov_deg, used = 30.0, "none"
-    views = np.radians([[35.0, 30.0], [215.0, -30.0]])  # (azimuth, elevation) per view
-    directions = np.stack([np.cos(views[:, 0]) * np.cos(views[:, 1]), np.sin(views[:, 0]) * np.cos(views[:, 1]),
-                           np.sin(views[:, 1])], axis=-1)  # (2, 3)
-    for name, vec in programs:
-        mesh = tessellate(build_solid(CADSequence.from_vector(vec).to_geometry()).shape, FINE_TESSELLATION)
-        center, radius = bounding_sphere(mesh.vertices)
-        eyes = center + directions * radius / np.sin(np.radians(fov_deg) / 2)  # the sphere fills the view
-        intrinsics = np.repeat(intrinsics_from_fov(fov_deg, (size, size))[None], len(eyes), axis=0)
-        result = renderer.render(mesh, intrinsics, look_at(eyes, center), (size, size))
-        Image.fromarray(np.concatenate(list(result.rgb), axis=1)).save(folder / f"{name}.png")
-        used = result.renderer
-    return used
-
-
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -237,25 +210,25 @@ def _positive(text: str) -> int:
     return value
 
 
-def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int = 2, previews: int = 0) -> Report:
+def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int = 2) -> Report:
     """Synthetic programs -> ``OUT/<name>.npy`` (+ ``OUT/report.json``, ``OUT/synth.json``).
 
     N programs of the stream of SEED (ids ``synth/SSSS_IIIIIIII``, files named by the last part)
     from the generator PRESET of :mod:`cadrecon.cad.synth`, drawn in WORKERS processes; each one
     was checked to build into one valid solid. The report records per id the feature of each
     extrusion and the draws rejected before it; synth.json the configuration and the statistics of
-    the set. PREVIEWS: PNG renders of the first PREVIEWS programs in ``OUT/previews/``.
+    the set. ``cadrecon render previews OUT -o OUT/previews`` draws them.
     """
     from cadrecon.cad.stats import format_stats, program_stats
     from cadrecon.cad.synth import SynthConfig, synthesize_many
 
-    if n < 1 or previews < 0:
-        raise ValueError(f"need n >= 1 and previews >= 0, got n={n}, previews={previews}")
+    if n < 1:
+        raise ValueError(f"need n >= 1, got n={n}")
     config = SynthConfig.preset(preset)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     report: Report = {}
-    programs: List[Tuple[str, np.ndarray]] = []
+    programs: list[tuple[str, np.ndarray]] = []
     for program in _progress(synthesize_many(n, seed, config, workers=workers), n, "synth"):
         name = id_file_name(program.id)
         np.save(out_dir / f"{name}.npy", program.vector)
@@ -265,8 +238,6 @@ def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int
     _write_report(out_dir, report)
     statistics = program_stats(vec for _, vec in programs)
     summary = {"n": n, "seed": seed, "preset": preset, "config": config.to_dict(), "stats": statistics}
-    if previews:
-        summary["previews_renderer"] = _write_previews(programs[:previews], out_dir / "previews")
     with open(out_dir / SYNTH_SUMMARY_NAME, "w") as fp:
         json.dump(summary, fp, indent=1)
     print(format_stats([(f"synth {preset} seed {seed}", statistics)]))
@@ -274,8 +245,8 @@ def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int
     return report
 
 
-def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = False, markdown: bool = False
-          ) -> Dict[str, object]:
+def stats(src: list[str], json_path: str | None = None, per_source: bool = False, markdown: bool = False
+          ) -> dict[str, object]:
     """Statistics of CAD programs: commands, curve types, loops per profile, curves per loop,
     extrusions per model, booleans, extent types, sequence lengths.
 
@@ -287,8 +258,8 @@ def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = Fa
     """
     from cadrecon.cad.stats import format_stats, program_stats, read_vectors
 
-    columns: List[Tuple[str, Dict[str, object]]] = []
-    problems: Dict[str, Dict[str, Optional[str]]] = {}
+    columns: list[tuple[str, dict[str, object]]] = []
+    problems: dict[str, dict[str, str | None]] = {}
     groups = [[entry] for entry in src] if per_source else [src]
     for group in groups:
         paths = [p for entry in group for p in find_sources([entry], BUILD_SUFFIXES)]
@@ -299,7 +270,7 @@ def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = Fa
                                                for status in ("rejected", "failed")}
         columns.append((", ".join(group), statistics))
     print(format_stats(columns, markdown=markdown))
-    result: Dict[str, object] = {"sets": {name: statistics for name, statistics in columns}, "problems": problems}
+    result: dict[str, object] = {"sets": {name: statistics for name, statistics in columns}, "problems": problems}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         with open(json_path, "w") as fp:
@@ -329,7 +300,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per model (default: %(default)s)")
     parser.set_defaults(run=build)
 
-    parser = subparsers.add_parser("synth", help="synthetic programs -> OUT/<name>.npy (+ report, previews)",
+    parser = subparsers.add_parser("synth", help="synthetic programs -> OUT/<name>.npy (+ report, statistics)",
                                    description=synth.__doc__)
     from cadrecon.cad.synth import PRESETS  # numpy-only module: cheap at start-up
 
@@ -341,8 +312,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="generator preset (default: %(default)s)")
     parser.add_argument("--workers", type=_cli_type(_positive, "workers"), default=2,
                         help="worker processes (default: %(default)s)")
-    parser.add_argument("--previews", type=_cli_type(_non_negative, "previews"), nargs="?", const=16, default=0,
-                        help="PNG renders of the first N programs (16 without N; default: none)")
     parser.set_defaults(run=synth)
 
     parser = subparsers.add_parser("stats", help="distributions of commands, loops, extrusions, booleans, ...",

@@ -1,0 +1,62 @@
+"""``cadrecon render ...``: pictures of CAD programs.
+
+Like ``cadrecon cad ...`` it takes files and folders, never stops on a bad model, and writes
+``OUT/report.json`` = ``{id: {"status": ..., "reason": ...}}`` beside its outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from cadrecon.cad.commands import REPORT_NAME, find_sources
+from cadrecon.cad.deepcad_io import VECTOR_SUFFIXES, deepcad_id, id_file_name, read_vector_file
+from cadrecon.cad.errors import CadError
+
+
+def previews(src: list[str], out: str, n: int = 16, size: int = 256) -> dict[str, dict[str, object]]:
+    """PNG previews of programs -> ``OUT/<name>.png`` (+ ``OUT/report.json``).
+
+    SRC: .npy or .h5 vectors and folders (searched recursively, in name order; for the output of
+    ``cadrecon cad synth`` that is index order). The first N programs (0: all) are built and
+    drawn from two sides, SIZE pixels square each, with EGL or, where EGL is missing, the ray
+    caster; the report records per id the renderer, or why the program gave no picture.
+    """
+    from cadrecon.render import build_renderer
+    from cadrecon.render.previews import write_preview
+
+    if n < 0 or size < 16:
+        raise ValueError(f"need n >= 0 and size >= 16, got n={n}, size={size}")
+    paths = find_sources(src, VECTOR_SUFFIXES)
+    paths = paths[:n] if n else paths
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    renderer = build_renderer("egl")
+    report: dict[str, dict[str, object]] = {}
+    for path in paths:
+        data_id = deepcad_id(path)
+        target = out_dir / f"{id_file_name(data_id)}.png"
+        try:
+            used = write_preview(read_vector_file(path), target, size, renderer)
+        except CadError as error:  # one program that does not build never stops the others
+            report[data_id] = {"status": error.status, "reason": error.reason}
+            continue
+        report[data_id] = {"status": "ok", "reason": None, "renderer": used, "file": str(target)}
+    with open(out_dir / REPORT_NAME, "w") as fp:
+        json.dump(report, fp, indent=1, sort_keys=True)
+    drawn = sum(entry["status"] == "ok" for entry in report.values())
+    print(f"previews: {drawn} of {len(report)} drawn -> {out_dir}", file=sys.stderr)
+    return report
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add this group's commands to ``cadrecon render``."""
+    parser = subparsers.add_parser("previews", help="npy | h5 programs -> OUT/<name>.png (two views each)",
+                                   description=previews.__doc__)
+    parser.add_argument("src", nargs="+", help="npy/h5 files or folders (searched recursively)")
+    parser.add_argument("-o", "--out", required=True, help="output folder")
+    parser.add_argument("-n", type=int, default=16, help="the first N programs, 0 for all (default: %(default)s)")
+    parser.add_argument("--size", type=int, default=256, help="pixels per view side (default: %(default)s)")
+    parser.set_defaults(run=previews)
