@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import inspect
 import io
 import json
 import os
@@ -21,7 +23,7 @@ from scipy.ndimage import binary_dilation, binary_erosion
 
 from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT
 from cadrecon.data.build import BuildError, BuildSettings, build_shards, merge_manifests, model_seed
-from cadrecon.data.sources import DeepCADSource, ModelRef, SourceModel, SynthSource, hash_split, shard_key
+from cadrecon.data.sources import SOURCES, DeepCADSource, ModelRef, SourceModel, SynthSource, hash_split, shard_key
 
 ROOT = Path(__file__).resolve().parents[1]
 CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
@@ -195,6 +197,30 @@ def test_gt_points_on_the_exact_surface_stay_inside_silhouettes_at_224(tmp_path:
     assert meta["points"]["tessellation"] == "fine"
 
 
+@pytest.mark.parametrize("name", SOURCES.names())
+def test_every_source_declares_its_command_line_options(name: str) -> None:
+    """A source's options name its constructor's arguments (required ones have no default), the
+    command line offers each of them, and leaving a required one out is a usage error naming it."""
+    from cadrecon.data.commands import build, register
+
+    entry = SOURCES.get(name)
+    assert entry.name == name
+    parameters = inspect.signature(entry).parameters
+    for option in entry.options:
+        assert option.dest in parameters and option.dest != "seed", option  # seed is the build's --seed
+        assert option.required == (parameters[option.dest].default is inspect.Parameter.empty), option
+    assert all(p.name in {o.dest for o in entry.options} | {"seed"} for p in parameters.values()
+               if p.default is inspect.Parameter.empty)
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    options = vars(parser.parse_args(["build", "--source", name, "-o", "OUT"]))
+    assert {option.dest for option in entry.options} <= set(options)
+    for option in entry.options:
+        if option.required:
+            with pytest.raises(ValueError, match=f"--source {name} needs {option.flag}"):
+                build(source=name, out="unused")
+
+
 def test_command_line_options_are_checked() -> None:
     from cadrecon.data.commands import build
 
@@ -202,8 +228,15 @@ def test_command_line_options_are_checked() -> None:
         build(source="synth", out="unused")
     with pytest.raises(ValueError, match="needs --root"):
         build(source="deepcad", out="unused")
-    with pytest.raises(ValueError, match="options of --source synth"):
+    with pytest.raises(ValueError, match="-n is an option of --source synth, not of --source deepcad"):
         build(source="deepcad", out="unused", root=str(CAD_JSON), n=3)
+    with pytest.raises(ValueError, match="--root and --split-file are options of --source deepcad"):
+        build(source="synth", out="unused", n=3, root=str(CAD_JSON), split_file="split.json")
+    with pytest.raises(ValueError, match="exclude each other"):
+        build(source="deepcad", out="unused", root=str(CAD_JSON), split_file="split.json",
+              split_fractions=[0.5, 0.25, 0.25])
+    with pytest.raises(ValueError, match="unknown source 'abc'"):
+        build(source="abc", out="unused")
 
 
 def test_egl_and_raycast_builds_agree(egl_build: Path, raycast_build: Path) -> None:

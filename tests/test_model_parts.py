@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 from pathlib import Path
 
@@ -261,6 +262,34 @@ def test_loss_set_weights_and_switches_heads(deepcad_fixtures: Path) -> None:
         LossSet([{"name": "cad", "wieght": 2}])
 
 
+# The named inputs a loss head may take (cadrecon/models/losses.py's docstring).
+LOSS_INPUTS = ("command_logits", "args_logits", "cad", "camera_pred", "camera_target", "camera_valid")
+
+
+@pytest.mark.parametrize("name", LOSSES.names())
+def test_every_loss_head_takes_named_inputs_and_returns_a_differentiable_total(name: str,
+                                                                               deepcad_fixtures: Path) -> None:
+    head = LOSSES.build(name)  # every head builds with its defaults
+    wanted = list(inspect.signature(head.forward).parameters)
+    assert wanted and set(wanted) <= set(LOSS_INPUTS)
+    extrinsics, intrinsics = random_cameras(1, 2)
+    target = camera_pose_encoding(extrinsics, intrinsics, HW)
+    inputs = dict(command_logits=torch.randn(1, 60, 6, requires_grad=True),
+                  args_logits=torch.randn(1, 60, 16, ARGS_DIM, requires_grad=True),
+                  cad=reference_batch(deepcad_fixtures, ["00000061"]),
+                  camera_pred=(target + 0.1).requires_grad_(), camera_target=target,
+                  camera_valid=torch.ones(1, 2, dtype=torch.bool))
+    out = head(**{key: inputs[key] for key in wanted})
+    total = out["total"]
+    assert total.ndim == 0 and torch.isfinite(total)
+    total.backward()
+    predictions = [inputs[key] for key in wanted if inputs[key].requires_grad]
+    assert predictions and all(p.grad is not None and p.grad.abs().sum() > 0 for p in predictions)
+    combined = LossSet([{"name": name}])(**inputs)  # a LossSet hands each head the inputs it names
+    assert float(combined["loss"]) == pytest.approx(float(total))
+    assert all(key == "loss" or key.startswith(f"{name}/") for key in combined)
+
+
 # ------------------------------------------------------------------------------ aggregators
 
 
@@ -269,7 +298,7 @@ def build_aggregator(name: str) -> nn.Module:
     return AGGREGATORS.build(name, in_channels=16, latent_dim=8, channels=(12, 10))
 
 
-@pytest.mark.parametrize("name", ["attention", "mean", "max"])
+@pytest.mark.parametrize("name", AGGREGATORS.names())
 def test_padded_views_change_nothing(name: str) -> None:
     torch.manual_seed(1)
     features = torch.randn(2, 3, 5, 4, 16)
@@ -291,7 +320,7 @@ def test_padded_views_change_nothing(name: str) -> None:
         torch.testing.assert_close(a, b)
 
 
-@pytest.mark.parametrize("name", ["attention", "mean", "max"])
+@pytest.mark.parametrize("name", AGGREGATORS.names())
 def test_aggregators_are_invariant_to_view_order(name: str) -> None:
     torch.manual_seed(2)
     features = torch.randn(1, 4, 3, 3, 16)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pickle
 import subprocess
 import sys
 import textwrap
@@ -47,10 +46,15 @@ CASES = {
 }
 
 
+# Constructor arguments that keep a renderer from standing in for another (EGL falls back to the
+# ray caster where it has no device: here that must fail, not pass as EGL).
+STRICT = {"egl": {"fallback_to_raycast": False}}
+
+
 @pytest.fixture(scope="module")
 def renders() -> dict[tuple[str, str], tuple[RenderResult, np.ndarray, np.ndarray]]:
-    """Every case rendered by both renderers (one EGL context for the module)."""
-    renderers = {"egl": build_renderer("egl", fallback_to_raycast=False), "raycast": build_renderer("raycast")}
+    """Every case rendered by every registered renderer (one EGL context for the module)."""
+    renderers = {name: build_renderer(name, **STRICT.get(name, {})) for name in RENDERERS.names()}
     results = {}
     for case, (size, views, shifted) in CASES.items():
         intrinsics, extrinsics = cameras(size, views, shifted)
@@ -60,7 +64,7 @@ def renders() -> dict[tuple[str, str], tuple[RenderResult, np.ndarray, np.ndarra
 
 
 @pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("name", ["egl", "raycast"])
+@pytest.mark.parametrize("name", RENDERERS.names())
 def test_projected_surface_points_land_in_the_mask(renders, name: str, case: str) -> None:
     result, intrinsics, extrinsics = renders[name, case]
     assert result.renderer == name
@@ -79,7 +83,7 @@ def test_projected_surface_points_land_in_the_mask(renders, name: str, case: str
 
 
 @pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("name", ["egl", "raycast"])
+@pytest.mark.parametrize("name", RENDERERS.names())
 def test_depth_back_projects_onto_the_surface(renders, name: str, case: str) -> None:
     result, intrinsics, extrinsics = renders[name, case]
     view = 0
@@ -108,7 +112,7 @@ def test_egl_agrees_with_the_raycast_reference(renders, case: str) -> None:
     assert np.mean(color_error <= 1) > 0.99
 
 
-@pytest.mark.parametrize("name", ["egl", "raycast"])
+@pytest.mark.parametrize("name", RENDERERS.names())
 def test_white_background_zero_background_depth_shaded_object(renders, name: str) -> None:
     result = renders[name, "wide-off-centre"][0]
     background = ~result.mask
@@ -119,11 +123,15 @@ def test_white_background_zero_background_depth_shaded_object(renders, name: str
     assert object_colors.max() < 255 and np.ptp(object_colors[:, 0]) > 40  # lit and shaded, not flat
 
 
-def test_registry_and_bad_input() -> None:
-    assert RENDERERS.names() == ["egl", "raycast"]
-    with pytest.raises(KeyError, match="known: egl, raycast"):
+def test_registry_knows_the_documented_renderers() -> None:
+    assert {"egl", "raycast"} <= set(RENDERERS.names())
+    with pytest.raises(KeyError, match=f"known: {', '.join(RENDERERS.names())}"):
         build_renderer("vulkan")
-    renderer = build_renderer("raycast")
+
+
+@pytest.mark.parametrize("name", RENDERERS.names())
+def test_bad_input_is_refused_naming_it(name: str) -> None:
+    renderer = build_renderer(name, **STRICT.get(name, {}))
     intrinsics, extrinsics = cameras((32, 32), 2)
     with pytest.raises(ValueError, match=r"\(V, 3, 4\)"):
         renderer.render(MESH, intrinsics, extrinsics[:, :3, :3], (32, 32))
@@ -168,7 +176,8 @@ def test_egl_renders_in_forked_workers_and_refuses_a_forked_context() -> None:
         with fork.Pool(1) as pool:
             after_parent = pool.map(render, range(1))
         copy = pickle.loads(pickle.dumps(renderer))
-        print([name for name, _ in in_workers], in_parent[0], after_parent[0][0], copy.render(MESH, intrinsics, extrinsics, (40, 48)).renderer)
+        copied = copy.render(MESH, intrinsics, extrinsics, (40, 48)).renderer
+        print([name for name, _ in in_workers], in_parent[0], after_parent[0][0], copied)
         print(all((mask == in_parent[1]).all() for _, mask in in_workers))
         """
     )

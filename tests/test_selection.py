@@ -206,8 +206,22 @@ def test_random_is_seeded_per_sample() -> None:
     assert RandomSelection().select(a, 50) == list(range(36))
 
 
+@pytest.mark.parametrize("name", SELECTION.names())
+def test_every_policy_picks_k_sorted_distinct_frames_reproducibly(name: str) -> None:
+    frames = handheld_orbit(1)
+    policy = SELECTION.build(name)  # every policy builds with its defaults
+    for k in (1, 5, frames.num_views - 1):
+        picks = policy.select(frames, k)
+        assert picks == sorted(set(picks)) and len(picks) == k, (k, picks)
+        assert all(isinstance(i, int) and 0 <= i < frames.num_views for i in picks)
+        assert SELECTION.build(name).select(frames, k) == picks  # the same sample, the same picks
+    assert policy.select(frames, frames.num_views + 3) == list(range(frames.num_views))
+    with pytest.raises(ValueError, match="budget"):
+        policy.select(frames, 0)
+
+
 def test_registry_and_one_call_form() -> None:
-    assert SELECTION.names() == ["gad", "random", "uniform"]
+    assert {"gad", "random", "uniform"} <= set(SELECTION.names())
     frames = handheld_orbit(0)
     picks = select_views("gad", frames.images, frames.intrinsics, frames.extrinsics, 8, sample_id="x",
                          lambda_r=0.3)

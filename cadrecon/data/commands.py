@@ -3,54 +3,70 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any, Dict, List, Optional
+import inspect
+from typing import TYPE_CHECKING, Any
 
-SOURCE_NAMES = ("synth", "deepcad")
+if TYPE_CHECKING:
+    from cadrecon.data.sources import SourceOption
 
 
-def build(source: str, out: str, n: Optional[int] = None, preset: Optional[str] = None,
-          root: Optional[str] = None, split_file: Optional[str] = None, seed: int = 0, views: int = 36,
-          size: int = 224, renderer: str = "egl", shard_size: int = 256, workers: int = 2,
-          timeout: float = 120.0, parts: int = 1, part: int = 0, png_compression: int = 6,
-          split_fractions: Optional[List[float]] = None, points_tessellation: str = "protocol",
-          progress: bool = True) -> Dict[str, Any]:
+def source_options() -> dict[str, tuple[SourceOption, list[str]]]:
+    """Every registered source's command-line options: dest -> (option, the sources that take it)."""
+    from cadrecon.data.sources import SOURCES
+
+    options: dict[str, tuple[SourceOption, list[str]]] = {}
+    for name in SOURCES.names():
+        for option in SOURCES.get(name).options:
+            known, owners = options.setdefault(option.dest, (option, []))
+            if known != option:
+                raise ValueError(f"sources {owners[0]} and {name} define the option {option.dest} differently")
+            owners.append(name)
+    return options
+
+
+def build(source: str, out: str, seed: int = 0, views: int = 36, size: int = 224, renderer: str = "egl",
+          shard_size: int = 256, workers: int = 2, timeout: float = 120.0, parts: int = 1, part: int = 0,
+          png_compression: int = 6, points_tessellation: str = "protocol", progress: bool = True,
+          **source_arguments: Any) -> dict[str, Any]:
     """Benchmark shards of a source -> OUT/{split}-{index:06d}.tar + OUT/manifest.json.
 
     Every model gets VIEWS renders at SIZE x SIZE along a hand-held orbit, its program and 8096
     GT surface points, all seeded by SEED and the model's id. Resumable: rerun the same command
     after an interruption; finished shards are kept. With PARTS > 1 this builds part PART only
-    and writes OUT/manifest.part-PART.json (join them with ``cadrecon data merge``).
+    and writes OUT/manifest.part-PART.json (join them with ``cadrecon data merge``). The options
+    of each SOURCE are its registered ``options`` (given as keyword arguments here; None: not given).
     """
     from cadrecon.data.build import BuildSettings, build_shards
-    from cadrecon.data.sources import build_source
+    from cadrecon.data.sources import SOURCES, build_source
 
-    splitting: Dict[str, Any] = {} if split_fractions is None else {"split_fractions": tuple(split_fractions)}
-    if source == "synth":
-        if n is None:
-            raise ValueError("--source synth needs -n (the number of models)")
-        if root is not None or split_file is not None:
-            raise ValueError("--root and --split-file are options of --source deepcad")
-        kwargs: Dict[str, Any] = {"n": n, "seed": seed, **splitting}
-        if preset is not None:
-            kwargs["preset"] = preset
-        model_source = build_source("synth", **kwargs)
-    elif source == "deepcad":
-        if root is None:
-            raise ValueError("--source deepcad needs --root (a cad_json or cad_vec folder)")
-        if n is not None or preset is not None:
-            raise ValueError("-n and --preset are options of --source synth")
-        if split_file is not None and split_fractions is not None:
-            raise ValueError("--split-fractions and --split-file exclude each other")
-        model_source = build_source("deepcad", root=root, split_file=split_file, **splitting)
-    else:
-        raise ValueError(f"unknown source {source!r}; known: {', '.join(SOURCE_NAMES)}")
+    if source not in SOURCES:
+        raise ValueError(f"unknown source {source!r}; known: {', '.join(SOURCES.names())}")
+    entry = SOURCES.get(source)
+    everyone = source_options()
+    given = {dest: value for dest, value in source_arguments.items() if value is not None}
+    for dest in given:
+        if dest not in everyone:
+            raise ValueError(f"no data source takes the option {dest!r}")
+    own = {option.dest: option for option in entry.options}
+    foreign = [dest for dest in given if dest not in own]
+    if foreign:
+        flags = " and ".join(everyone[dest][0].flag for dest in foreign)
+        owners = sorted({name for dest in foreign for name in everyone[dest][1]})
+        verb = "is an option" if len(foreign) == 1 else "are options"
+        raise ValueError(f"{flags} {verb} of --source {' | '.join(owners)}, not of --source {source}")
+    for option in own.values():
+        if option.required and option.dest not in given:
+            raise ValueError(f"--source {source} needs {option.flag} ({option.help})")
+    if "seed" in inspect.signature(entry).parameters:
+        given["seed"] = seed
+    model_source = build_source(source, **given)
     settings = BuildSettings(views=views, size=size, renderer=renderer, shard_size=shard_size, seed=seed,
                              points_tessellation=points_tessellation, png_compression=png_compression)
     return build_shards(model_source, out, settings, workers=workers, timeout_s=timeout, parts=parts,
                         part=part, progress=progress)
 
 
-def merge(folders: List[str], out: Optional[str] = None, verify: bool = False) -> Dict[str, Any]:
+def merge(folders: list[str], out: str | None = None, verify: bool = False) -> dict[str, Any]:
     """Join the part manifests (manifest.part-I.json) of FOLDERS into OUT/manifest.json.
 
     Fails, naming what is wrong, on a missing or duplicated part or shard, or parts of different
@@ -63,20 +79,16 @@ def merge(folders: List[str], out: Optional[str] = None, verify: bool = False) -
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add this group's commands to ``cadrecon data``."""
+    from cadrecon.data.sources import SOURCES
     from cadrecon.render.renderers import RENDERERS  # numpy only: GL and embree load on first render
 
     parser = subparsers.add_parser("build", help="benchmark shards + manifest.json (resumable)",
                                    description=build.__doc__)
-    parser.add_argument("--source", required=True, choices=SOURCE_NAMES, help="where the models come from")
+    parser.add_argument("--source", required=True, choices=SOURCES.names(), help="where the models come from")
     parser.add_argument("-o", "--out", required=True, help="output folder")
-    parser.add_argument("-n", type=int, default=None, help="synth: number of models")
-    parser.add_argument("--preset", default=None, help="synth: generator preset")
-    parser.add_argument("--root", default=None, help="deepcad: cad_json (or cad_vec) folder, searched recursively")
-    parser.add_argument("--split-file", dest="split_file", default=None,
-                        help="deepcad: train_val_test_split.json (default: 90/5/5 by a hash of the id)")
-    parser.add_argument("--split-fractions", dest="split_fractions", type=float, nargs=3, default=None,
-                        metavar=("TRAIN", "VAL", "TEST"),
-                        help="train/validation/test shares of the hash split (default: 0.9 0.05 0.05)")
+    for option, owners in source_options().values():  # each source's own options, None when not given
+        parser.add_argument(option.flag, dest=option.dest, type=option.type, nargs=option.nargs, default=None,
+                            metavar=option.metavar, help=f"{', '.join(owners)}: {option.help}")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of programs, trajectories, points (default: %(default)s)")
     parser.add_argument("--views", type=int, default=36, help="frames per model (default: %(default)s)")

@@ -28,9 +28,10 @@ from __future__ import annotations
 import hashlib
 import itertools
 import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Protocol, Sequence, Tuple
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -48,7 +49,7 @@ def shard_key(model_id: str) -> str:
     return model_id.replace("/", "_")
 
 
-def check_model_id(model_id: str) -> Optional[str]:
+def check_model_id(model_id: str) -> str | None:
     """Why ``model_id`` cannot name a shard sample, or None when it can."""
     if not _ID_PATTERN.fullmatch(model_id):
         return f"id {model_id!r} has characters other than letters, digits, '_', '-' and '/'"
@@ -89,7 +90,7 @@ class SourceModel:
     vector: np.ndarray
     geometry: Any  # cadrecon.cad.geometry.ProgramGeom
     gt_solid: str
-    info: Dict[str, Any] = field(default_factory=dict)  # recorded in meta.json as "source_info"
+    info: dict[str, Any] = field(default_factory=dict)  # recorded in meta.json as "source_info"
 
 
 @dataclass(frozen=True)
@@ -97,16 +98,41 @@ class SourceRejection:
     """A model the source itself refuses before any work (duplicate id, unusable id)."""
 
     id: str
-    split: Optional[str]
+    split: str | None
     reason: str
 
 
+@dataclass(frozen=True)
+class SourceOption:
+    """A command-line option of ``cadrecon data build`` that fills the constructor argument
+    ``dest`` of a source. ``type`` and ``nargs`` are argparse's; a ``required`` option has no
+    default in the constructor."""
+
+    flag: str
+    dest: str
+    help: str
+    type: Callable[[str], Any] = str
+    nargs: int | None = None
+    metavar: tuple[str, ...] | None = None
+    required: bool = False
+
+
+SPLIT_FRACTIONS_OPTION = SourceOption(
+    "--split-fractions", "split_fractions", "train/validation/test shares of the hash split (default: 0.9 0.05 0.05)",
+    type=float, nargs=3, metavar=("TRAIN", "VAL", "TEST"))
+
+
 class ModelSource(Protocol):
-    """What the builder asks of a source (entries of ``SOURCES``); must be picklable."""
+    """What the builder asks of a source (entries of ``SOURCES``); must be picklable.
+
+    ``options`` are the source's own command-line options (``cadrecon data build`` adds them);
+    a source whose constructor takes ``seed`` is also given the build's ``--seed``.
+    """
 
     name: str
+    options: ClassVar[tuple[SourceOption, ...]]
 
-    def models(self) -> Tuple[List[ModelRef], List[SourceRejection]]:
+    def models(self) -> tuple[list[ModelRef], list[SourceRejection]]:
         """Every model, sorted by id, plus those refused up front."""
         ...
 
@@ -114,7 +140,7 @@ class ModelSource(Protocol):
         """The program of one model; raises a ``CadError`` (rejected or failed) otherwise."""
         ...
 
-    def describe(self) -> Dict[str, Any]:
+    def describe(self) -> dict[str, Any]:
         """The source's parameters, recorded in the manifest (a rerun must match them)."""
         ...
 
@@ -140,30 +166,41 @@ class DeepCADSource:
             DeepCAD's, e.g. ``0000/00000061``). Where an id has both, the json (unquantized) wins.
         split_file: DeepCAD's ``train_val_test_split.json``; only the models it lists are built,
             in its splits. Without it, every model found is built, split by :func:`hash_split`.
+        split_fractions: the shares of :func:`hash_split` (default ``DEFAULT_SPLIT_FRACTIONS``);
+            not with ``split_file``.
     """
 
     name = "deepcad"
+    options = (
+        SourceOption("--root", "root", "cad_json (or cad_vec) folder, searched recursively", required=True),
+        SourceOption("--split-file", "split_file",
+                     "train_val_test_split.json (default: 90/5/5 by a hash of the id)"),
+        SPLIT_FRACTIONS_OPTION,
+    )
 
-    def __init__(self, root: str, split_file: Optional[str] = None,
-                 split_fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS) -> None:
+    def __init__(self, root: str, split_file: str | None = None,
+                 split_fractions: Sequence[float] | None = None) -> None:
+        if split_file is not None and split_fractions is not None:
+            raise ValueError("--split-fractions and --split-file exclude each other")
         self.root = Path(root)
         self.split_file = None if split_file is None else Path(split_file)
-        self.split_fractions = tuple(float(f) for f in split_fractions)
+        fractions = DEFAULT_SPLIT_FRACTIONS if split_fractions is None else split_fractions
+        self.split_fractions = tuple(float(f) for f in fractions)
         hash_split("", self.split_fractions)  # bad fractions fail here, not per model
         if not self.root.is_dir():
             raise FileNotFoundError(f"DeepCAD root folder not found: {self.root}")
-        self._listing: Dict[str, int] = {}
+        self._listing: dict[str, int] = {}
 
-    def describe(self) -> Dict[str, Any]:
+    def describe(self) -> dict[str, Any]:
         return {"name": self.name, "root": str(self.root.resolve()),
                 "split_file": None if self.split_file is None else str(self.split_file.resolve()),
                 "split_fractions": list(self.split_fractions), **self._listing}
 
-    def models(self) -> Tuple[List[ModelRef], List[SourceRejection]]:
+    def models(self) -> tuple[list[ModelRef], list[SourceRejection]]:
         from cadrecon.cad.deepcad_io import deepcad_id, read_split
 
-        by_id: Dict[str, Path] = {}
-        duplicates: List[Tuple[str, Path]] = []
+        by_id: dict[str, Path] = {}
+        duplicates: list[tuple[str, Path]] = []
         for suffix in DEEPCAD_SUFFIXES:  # json first, so an id's json wins over its h5
             for path in sorted(self.root.rglob(f"*{suffix}")):
                 if not path.is_file():
@@ -217,9 +254,15 @@ class SynthSource:
         n: number of models (indices 0 .. n-1).
         seed: the generator's seed (program ids are ``synth/SSSS_IIIIIIII``).
         preset: a :data:`cadrecon.cad.synth.PRESETS` name.
+        split_fractions: the shares of :func:`hash_split`.
     """
 
     name = "synth"
+    options = (
+        SourceOption("-n", "n", "number of models", type=int, required=True),
+        SourceOption("--preset", "preset", "generator preset (default: default)"),
+        SPLIT_FRACTIONS_OPTION,
+    )
 
     def __init__(self, n: int, seed: int = 0, preset: str = "default",
                  split_fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS) -> None:
@@ -232,11 +275,11 @@ class SynthSource:
         self.n, self.seed, self.preset = n, seed, preset
         self.split_fractions = tuple(float(f) for f in split_fractions)
 
-    def describe(self) -> Dict[str, Any]:
+    def describe(self) -> dict[str, Any]:
         return {"name": self.name, "n": self.n, "seed": self.seed, "preset": self.preset,
                 "split_fractions": list(self.split_fractions)}
 
-    def models(self) -> Tuple[List[ModelRef], List[SourceRejection]]:
+    def models(self) -> tuple[list[ModelRef], list[SourceRejection]]:
         from cadrecon.cad.synth import program_id
 
         refs = [ModelRef(program_id(self.seed, i), hash_split(program_id(self.seed, i), self.split_fractions), i)
