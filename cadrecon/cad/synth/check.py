@@ -15,7 +15,6 @@ from cadrecon.cad.sequence import CADSequence
 from cadrecon.cad.synth.config import ProgramRejected
 from cadrecon.cad.synth.geometry import HALF_CUBE, TICK
 
-# ----------------------------------------------------------------------------- check
 MIN_BODY_VOLUME = 1e-3  # normalized units^3; the smallest base drawn is about 0.01
 MIN_FEATURE_VOLUME = (4 * TICK) ** 3  # a step changing less than a 4-code cube of material does nothing visible
 EXTREME_TOLERANCE = 3 * TICK  # quantization moves the solid's extreme by up to about two codes

@@ -46,7 +46,6 @@ class ProgramRejected(CadError):
     status = "rejected"
 
 
-# ------------------------------------------------------------------------------ config
 def _weights(**weights: float) -> Callable[[], dict[str, float]]:
     return lambda: dict(weights)
 
@@ -226,7 +225,6 @@ class SynthConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
 
 
 PRESETS: dict[str, SynthConfig] = {

@@ -20,7 +20,6 @@ from cadrecon.cad.synth.geometry import HALF_CUBE
 from cadrecon.cad.synth.layout import Step
 
 
-# ---------------------------------------------------------------------------- encode
 def _curve_span(curve: Curve, direction: np.ndarray) -> tuple[float, float]:
     """min and max of ``point . direction`` over a curve (arcs and circles exactly)."""
     if isinstance(curve, Line):

@@ -12,7 +12,6 @@ import numpy as np
 from cadrecon.cad.plane import CoordSystem
 
 
-# ---------------------------------------------------------------------------- frames
 @dataclass(frozen=True)
 class Frame:
     """A sketch plane's orientation: the JSON-style axes it is encoded from and the axes the

@@ -160,7 +160,6 @@ def _box_sides(box: Box, spans: dict[tuple[int, int], tuple[float, float]], dept
             if hi > lo]
 
 
-
 def _is_rectangle(loop: list[Curve]) -> bool:
     """Four axis-parallel lines: a face whose edges a notch can cross."""
     return len(loop) == 4 and all(isinstance(c, Line) and np.any(np.isclose(c.start, c.end)) for c in loop)
@@ -188,26 +187,3 @@ def _map_shape(shape: Shape2D, matrix: np.ndarray) -> Shape2D:
 def _loop_box(loop: list[Curve]) -> Box:
     corners = np.concatenate([curve.bbox for curve in loop], axis=0)
     return Box(*corners.min(axis=0), *corners.max(axis=0))
-
-
-# ---------------------------------------------------------------------------- encode
-def _curve_span(curve: Curve, direction: np.ndarray) -> tuple[float, float]:
-    """min and max of ``point . direction`` over a curve (arcs and circles exactly)."""
-    if isinstance(curve, Line):
-        values = [float(curve.start @ direction), float(curve.end @ direction)]
-        return min(values), max(values)
-    norm = float(np.linalg.norm(direction))
-    center = float(curve.center @ direction)
-    if isinstance(curve, Circle):
-        return center - curve.radius * norm, center + curve.radius * norm
-    values = [float(curve.start @ direction), float(curve.end @ direction)]
-    if norm > 0:
-        start, end = (curve.start, curve.end) if cross2(curve.mid - curve.start, curve.end - curve.start) > 0 \
-            else (curve.end, curve.start)  # read the arc counter-clockwise
-        a_start = math.atan2(*(start - curve.center)[::-1])
-        sweep = (math.atan2(*(end - curve.center)[::-1]) - a_start) % (2 * math.pi)
-        for sign in (-1.0, 1.0):
-            extreme = math.atan2(*(sign * direction)[::-1])
-            if (extreme - a_start) % (2 * math.pi) <= sweep:
-                values.append(center + sign * curve.radius * norm)
-    return min(values), max(values)

@@ -24,7 +24,6 @@ from cadrecon.cad.synth.geometry import HALF_CUBE, MAX_EXTENT, TICK, Box, Shape2
 from cadrecon.cad.synth.outlines import OUTLINES
 
 
-# ------------------------------------------------------------------------------ design
 @dataclass
 class Step:
     """One sketch-extrude of the design. ``origin`` (base-frame local coordinates) is the point
