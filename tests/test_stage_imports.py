@@ -13,8 +13,8 @@ import cadrecon
 PACKAGE = Path(cadrecon.__file__).parent
 # Upstream first. A module of a stage may import its own stage, the stages before it and the
 # shared utilities; ``cli`` reaches the stages above it only through import_module(name) strings.
-STAGES = ("cad", "render", "selection", "data", "metrics", "models", "eval", "reconstruct", "train", "sweep", "cli",
-          "quickstart")
+STAGES = ("cad", "render", "selection", "data", "metrics", "models", "eval", "reconstruct", "train", "pretrain",
+          "sweep", "cli", "quickstart")
 SHARED = ("cadrecon", "registry", "logs")
 # Imports against the order that are known and left for their owners, each with its reason; the
 # test fails when one of them goes away, so that it is removed here too.
