@@ -286,7 +286,7 @@ def test_every_loss_head_takes_named_inputs_and_returns_a_differentiable_total(n
     predictions = [inputs[key] for key in wanted if inputs[key].requires_grad]
     assert predictions and all(p.grad is not None and p.grad.abs().sum() > 0 for p in predictions)
     combined = LossSet([{"name": name}])(**inputs)  # a LossSet hands each head the inputs it names
-    assert float(combined["loss"]) == pytest.approx(float(total.detach()))
+    assert float(combined["loss"].detach()) == pytest.approx(float(total.detach()))
     assert all(key == "loss" or key.startswith(f"{name}/") for key in combined)
 
 
