@@ -134,8 +134,8 @@ class SynthConfig:
 
     # The base body.
     base_turn_prob: float = 0.3  # an axis-aligned base sketched with another in-plane x axis than the standard one
-    base_placements: dict[str, float] = field(default_factory=lambda: {  # where the footprint lies around the origin
-        "centered": 0.6, "corner": 0.25, "centered_edge": 0.15})
+    base_placements: dict[str, float] = field(  # where the footprint lies around the origin
+        default_factory=_weights(centered=0.6, corner=0.25, centered_edge=0.15))
     two_sides_splits: tuple[float, ...] = (0.5, 0.65, 0.8)  # a two-sided base's share of height on its longer side
     base_flip_prob: float = 0.15  # a one-sided base extruded against its sketch normal
     base_along_u_prob: float = 0.6  # the footprint's major side along the sketch's u axis (else v)
@@ -144,8 +144,7 @@ class SynthConfig:
     # Features (``Designer.draw``).
     feature_tries: int = 12  # feature draws per program before it ends short of its drawn count
     extension_prob: float = 0.35  # a join or new body that extends the base at a side (else a boss on a face)
-    cuts: dict[str, float] = field(default_factory=lambda: {  # the kind of a cut
-        "hole": 0.5, "pocket": 0.3, "notch": 0.2})
+    cuts: dict[str, float] = field(default_factory=_weights(hole=0.5, pocket=0.3, notch=0.2))  # the kind of a cut
     tube_prob: float = 0.25  # a boss with a hole through it (a tube), when the config allows holes
     tube_hole_scale: tuple[float, float] = (0.4, 0.8)  # a tube's hole / the boss's inner region
     boss_height: tuple[float, float] = (0.25, 1.5)  # a boss's height / its outline's major side
@@ -162,8 +161,8 @@ class SynthConfig:
     extension_heights: tuple[float, ...] = (0.4, 0.6, 1.6, 2.5, 3.5)  # an extension's height / the base's height
     round_trim_reach: tuple[float, float] = (0.25, 0.7)  # a round trim's radius, from the sides (0) to the corners (1)
     profile_trim_top_prob: float = 0.7  # a profile trim that shapes the body's top (else its bottom)
-    profile_trims: dict[str, float] = field(default_factory=lambda: {  # the side view a profile trim cuts
-        "chamfer": 0.4, "round": 0.4, "arch": 0.2})
+    profile_trims: dict[str, float] = field(  # the side view a profile trim cuts
+        default_factory=_weights(chamfer=0.4, round=0.4, arch=0.2))
     profile_trim_size: tuple[float, float] = (0.2, 0.45)  # a chamfer or round / the body's short side in the view
     arch_rise: tuple[float, float] = (0.15, 0.35)  # an arch's rise / the body's height
 
