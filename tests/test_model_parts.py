@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cadrecon.cad.constants import ARG_NAMES, ARGS_DIM, CMD_ARGS_MASK, EOS_IDX, EOS_VEC, EXT_IDX, MAX_TOTAL_LEN
-from cadrecon.cad.constrained import check_program, constrained_decode
+from cadrecon.cad.constrained import constrained_decode, grammar_violations
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
 from cadrecon.models.camera import (
@@ -242,7 +243,8 @@ def test_loss_set_weights_and_switches_heads(deepcad_fixtures: Path) -> None:
                   camera_pred=target + 0.1, camera_target=target, camera_valid=torch.ones(1, 2, dtype=torch.bool))
     out = LossSet()(**inputs)
     assert float(out["loss"]) == pytest.approx(float(out["cad/total"] + out["camera/total"]))
-    weighted = LossSet([{"name": "cad", "init_args": {"args_weight": 1.0}}, {"name": "camera", "weight": 0.5}])(**inputs)
+    terms = [{"name": "cad", "init_args": {"args_weight": 1.0}}, {"name": "camera", "weight": 0.5}]
+    weighted = LossSet(terms)(**inputs)
     assert float(weighted["cad/total"]) == pytest.approx(float(out["cad/command"] + out["cad/args"]))
     assert float(weighted["loss"]) == pytest.approx(float(weighted["cad/total"] + 0.5 * out["camera/total"]))
     cad_only = {k: v for k, v in inputs.items() if not k.startswith("camera")}
@@ -260,6 +262,34 @@ def test_loss_set_weights_and_switches_heads(deepcad_fixtures: Path) -> None:
         LossSet([{"name": "cad", "wieght": 2}])
 
 
+# The named inputs a loss head may take (cadrecon/models/losses.py's docstring).
+LOSS_INPUTS = ("command_logits", "args_logits", "cad", "camera_pred", "camera_target", "camera_valid")
+
+
+@pytest.mark.parametrize("name", LOSSES.names())
+def test_every_loss_head_takes_named_inputs_and_returns_a_differentiable_total(name: str,
+                                                                               deepcad_fixtures: Path) -> None:
+    head = LOSSES.build(name)  # every head builds with its defaults
+    wanted = list(inspect.signature(head.forward).parameters)
+    assert wanted and set(wanted) <= set(LOSS_INPUTS)
+    extrinsics, intrinsics = random_cameras(1, 2)
+    target = camera_pose_encoding(extrinsics, intrinsics, HW)
+    inputs = dict(command_logits=torch.randn(1, 60, 6, requires_grad=True),
+                  args_logits=torch.randn(1, 60, 16, ARGS_DIM, requires_grad=True),
+                  cad=reference_batch(deepcad_fixtures, ["00000061"]),
+                  camera_pred=(target + 0.1).requires_grad_(), camera_target=target,
+                  camera_valid=torch.ones(1, 2, dtype=torch.bool))
+    out = head(**{key: inputs[key] for key in wanted})
+    total = out["total"]
+    assert total.ndim == 0 and torch.isfinite(total)
+    total.backward()
+    predictions = [inputs[key] for key in wanted if inputs[key].requires_grad]
+    assert predictions and all(p.grad is not None and p.grad.abs().sum() > 0 for p in predictions)
+    combined = LossSet([{"name": name}])(**inputs)  # a LossSet hands each head the inputs it names
+    assert float(combined["loss"].detach()) == pytest.approx(float(total.detach()))
+    assert all(key == "loss" or key.startswith(f"{name}/") for key in combined)
+
+
 # ------------------------------------------------------------------------------ aggregators
 
 
@@ -268,7 +298,7 @@ def build_aggregator(name: str) -> nn.Module:
     return AGGREGATORS.build(name, in_channels=16, latent_dim=8, channels=(12, 10))
 
 
-@pytest.mark.parametrize("name", ["attention", "mean", "max"])
+@pytest.mark.parametrize("name", AGGREGATORS.names())
 def test_padded_views_change_nothing(name: str) -> None:
     torch.manual_seed(1)
     features = torch.randn(2, 3, 5, 4, 16)
@@ -290,7 +320,7 @@ def test_padded_views_change_nothing(name: str) -> None:
         torch.testing.assert_close(a, b)
 
 
-@pytest.mark.parametrize("name", ["attention", "mean", "max"])
+@pytest.mark.parametrize("name", AGGREGATORS.names())
 def test_aggregators_are_invariant_to_view_order(name: str) -> None:
     torch.manual_seed(2)
     features = torch.randn(1, 4, 3, 3, 16)
@@ -366,7 +396,7 @@ def test_tiny_decoder_overfits_four_programs(deepcad_fixtures: Path) -> None:
     assert command_acc == 1.0 and args_acc >= 0.95, (step, command_acc, args_acc)
     for b, sample_id in enumerate(ids):
         program = constrained_decode(out.command_logits[b], out.args_logits[b])
-        assert check_program(program) == []
+        assert grammar_violations(program) == []
         assert len(program) == int(positions[b].sum())
         assert (program[:, 0] == cad[b, : len(program), 0].numpy()).all()
 
