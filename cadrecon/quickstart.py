@@ -109,9 +109,36 @@ def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> List[Any]:
     return items
 
 
+def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program: np.ndarray,
+                         retrieval: Any, workers: int, seed: int) -> Dict[str, Dict[str, Any]]:
+    """The trained model, the constant program and retrieval on real DeepCAD models (``cad_json``,
+    built into shards of the quickstart's format, all in the test split): out of distribution for
+    a model trained on synthetic programs, so reported, not judged."""
+    import lightning.pytorch as pl
+
+    from cadrecon.cli import run_group
+    from cadrecon.data.datamodule import ShardDataModule
+    from cadrecon.eval.retrieval import score_retrieval
+
+    shards = out / "deepcad_shards"
+    run_group("data", ["build", "--source", "deepcad", "--root", str(cad_json), "--views", "36", "--size", "112",
+                       "--split-fractions", "0", "0", "1", "--workers", str(workers), "-o", str(shards)])
+    datamodule = ShardDataModule(**{**cli.datamodule.hparams, "root": str(shards)})
+    # its own trainer and folder, so the synthetic test's test_metrics.json stays as it is
+    trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+                         enable_model_summary=False, default_root_dir=str(out / "deepcad"))
+    tested = trainer.test(cli.model, datamodule=datamodule, ckpt_path=checkpoint, verbose=False)[0]
+    retrieved, _ = score_retrieval(retrieval, datamodule.test_dataloader(), workers, seed)
+    return {"model": {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()},
+            "baseline": score_constant_program(shards, program, workers, seed),
+            "retrieval": retrieved}
+
+
 def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: Optional[str] = None,
-               workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6) -> Dict[str, Any]:
-    """Run the five steps; returns the content of ``metrics.json``."""
+               workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6,
+               deepcad_json: Optional[str] = None) -> Dict[str, Any]:
+    """Run the five steps; returns the content of ``metrics.json``. With ``deepcad_json`` (a
+    DeepCAD cad_json folder) the same checkpoint and baselines are also scored on those models."""
     from cadrecon.cli import run_group
     from cadrecon.eval.report import Report, Table, write_report
     from cadrecon.train import run_lightning_cli
@@ -152,7 +179,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     _step(4, 5, "scoring the baselines: the most common training program, and retrieval by the views")
     from cadrecon.eval.retrieval import ViewRetrieval, score_retrieval
 
-    baseline = score_constant_program(shards, most_common_program(shards), workers, seed)
+    constant = most_common_program(shards)
+    baseline = score_constant_program(shards, constant, workers, seed)
     retrieval = ViewRetrieval(split_samples(shards, "train", frames=None))
     # the same test views (GAD's choice) as the model's
     retrieved_metrics, retrieved = score_retrieval(retrieval, cli.datamodule.test_dataloader(), workers, seed)
@@ -163,8 +191,20 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
               "retrieval": {k: retrieved_metrics.get(k) for k in REPORTED},
               "details": {"model": model_metrics, "baseline": baseline, "retrieval": retrieved_metrics,
                           "retrieved_ids": retrieved,
-                          "models": models, "seed": seed, "config": str(config_path),
-                          "wall_s": round(time.time() - started, 1)}}
+                          "models": models, "seed": seed, "config": str(config_path)}}
+    tables = [Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
+                                   "Most common training program": result["details"]["baseline"],
+                                   "Nearest training model by its views": result["details"]["retrieval"]},
+                    columns=REPORTED)]
+    if deepcad_json:
+        print(f"\nscoring the same checkpoint on the DeepCAD models of {deepcad_json}", file=sys.stderr, flush=True)
+        real = score_deepcad_models(cli, chosen, deepcad_json, out, constant, retrieval, workers, seed)
+        result["deepcad"] = {name: {k: scores.get(k) for k in REPORTED} for name, scores in real.items()}
+        result["details"]["deepcad"] = real
+        tables.append(Table(f"DeepCAD models of {deepcad_json} (out of distribution)",
+                            {"VGGT-CAD (quickstart)": real["model"], "Most common training program": real["baseline"],
+                             "Nearest training model by its views": real["retrieval"]}, columns=REPORTED))
+    result["details"]["wall_s"] = round(time.time() - started, 1)
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     manifest = json.loads((shards / "manifest.json").read_text())
     report = Report(
@@ -172,10 +212,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
         intro=(f"{sum(manifest['counts'].values())} synthetic models (seed {seed}), 36 posed 112 px views "
                f"each; a toy-size VGGT-CAD trained from scratch on one CPU ({config_path.name}). "
                "These numbers measure the pipeline on toy data, not the paper's setting."),
-        tables=[Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
-                                     "Most common training program": result["details"]["baseline"],
-                                     "Nearest training model by its views": result["details"]["retrieval"]},
-                      columns=REPORTED)],
+        tables=tables,
         gallery=gallery(cli, shards, gallery_items, chosen),
         appendix={"Configuration": config_path.read_text()})
     paths = write_report(report, out)
@@ -193,5 +230,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--config", default=None, help=f"training config (default: {DEFAULT_CONFIG})")
     parser.add_argument("--workers", type=int, default=2, help="processes for building and scoring solids")
     parser.add_argument("--max-steps", type=int, default=None, help="override the config's training steps")
+    parser.add_argument("--deepcad-json", default=None,
+                        help="also score the checkpoint and the baselines on these DeepCAD cad_json models")
     options = parser.parse_args(argv)
-    quickstart(options.out, options.models, options.seed, options.config, options.workers, options.max_steps)
+    quickstart(options.out, options.models, options.seed, options.config, options.workers, options.max_steps,
+               deepcad_json=options.deepcad_json)

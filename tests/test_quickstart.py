@@ -14,7 +14,9 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
     from cadrecon.quickstart import REPORTED, quickstart
 
     out = tmp_path / "quickstart"
-    result = quickstart(str(out), models=40, seed=0, workers=2, max_steps=3, gallery_items=2)
+    cad_json = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "deepcad" / "cad_json"
+    result = quickstart(str(out), models=40, seed=0, workers=2, max_steps=3, gallery_items=2,
+                        deepcad_json=str(cad_json))
     written = json.loads((out / "metrics.json").read_text())
     assert written == json.loads(json.dumps(result))
     assert set(written["model"]) == set(REPORTED) == set(written["baseline"]) == set(written["retrieval"])
@@ -26,6 +28,13 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
     retrieved = written["details"]["retrieved_ids"]  # test id -> the training model retrieved
     assert len(retrieved) == manifest["counts"]["test"] and not set(retrieved) & set(retrieved.values())
     assert sum(manifest["counts"].values()) == 40 and manifest["counts"]["test"] > 0
+    # the same checkpoint and baselines on the real DeepCAD models, in their own folder
+    assert set(written["deepcad"]) == {"model", "baseline", "retrieval"}
+    real = json.loads((out / "deepcad_shards" / "manifest.json").read_text())
+    assert real["counts"]["test"] == sum(real["counts"].values()) > 0
+    assert written["deepcad"]["baseline"]["invalid_ratio"] == 0.0
+    synthetic_test = json.loads(next((out / "train").rglob("test_metrics.json")).read_text())
+    assert synthetic_test["acc_cmd"] == written["model"]["acc_cmd"]  # not overwritten by the DeepCAD test
     report = (out / "report.md").read_text()
     assert "Most common training program" in report and "Nearest training model" in report and "## Reconstructions" in report
     assert (out / "report.html").stat().st_size > 0
