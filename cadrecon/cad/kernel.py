@@ -19,6 +19,13 @@ program gives DeepCAD's solid, its failures included:
 Where DeepCAD builds silently but the result is not one valid solid (open wire, BRepCheck failure,
 several or no solids) the build still returns the shape, so the evaluation protocol can sample it
 as DeepCAD does, and :class:`BuildResult` says what is wrong; ``strict=True`` raises instead.
+
+``lenient=True`` is ``create_CAD`` for any codes (:mod:`cadrecon.cad.deepcad_decoding`): the
+first extrusion's operation is ignored, a later one whose operation matches no branch is built
+and then left out (the body is kept), an extent type other than Symmetric / TwoSides extrudes
+one side, and a null OCCT result is passed on as pythonocc passes ``None``: it fails the next
+call that uses it, and a null final shape is returned (DeepCAD's sampling of it fails).
+Otherwise an unknown operation or extent type, and any null result, is a KernelError.
 """
 
 from __future__ import annotations
@@ -101,6 +108,22 @@ def _shape(what: str, call: Callable[[], ShapeT]) -> ShapeT:
     shape = occt_call(what, call)
     if shape.IsNull():
         raise KernelError(f"{what}: OCCT returned a null shape")
+    return shape
+
+
+def _nullable(what: str, call: Callable[[], ShapeT], lenient: bool) -> Optional[ShapeT]:
+    """``_shape``, or with ``lenient`` pythonocc's convention: a null result comes back as None."""
+    if not lenient:
+        return _shape(what, call)
+    shape = occt_call(what, call)
+    return None if shape.IsNull() else shape
+
+
+def _operand(what: str, shape: Optional[ShapeT]) -> ShapeT:
+    """A shape passed to an OCCT call: None (a null result passed on) fails that call, as
+    pythonocc's type check of the argument does."""
+    if shape is None:
+        raise KernelError(f"{what}: an input is a null shape")
     return shape
 
 
@@ -192,15 +215,16 @@ def _face_statuses(face: TopoDS_Face) -> List[str]:
 
 @dataclass
 class _Extrusion:
-    solid: TopoDS_Shape  # before the boolean with the body
+    solid: Optional[TopoDS_Shape]  # before the boolean with the body
     face: TopoDS_Face  # its profile, kept to explain an invalid result
     open_loops: List[int]
 
 
-def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
-    """One sketch-extrude as DeepCAD's ``create_by_extrude`` builds it."""
+def _extrusion(extrude: ExtrudeGeom, where: str, lenient: bool = False) -> _Extrusion:
+    """One sketch-extrude as DeepCAD's ``create_by_extrude`` builds it (``solid`` None: a null
+    result, passed on in lenient mode)."""
     _check_finite(extrude, where)
-    if extrude.extent_type not in (C.ONE_SIDE, C.SYMMETRIC, C.TWO_SIDES):
+    if not lenient and extrude.extent_type not in (C.ONE_SIDE, C.SYMMETRIC, C.TWO_SIDES):
         raise KernelError(f"{where}: unknown extent type {extrude.extent_type}")
     if not extrude.loops:
         raise KernelError(f"{where}: profile has no loops")
@@ -216,18 +240,17 @@ def _extrusion(extrude: ExtrudeGeom, where: str) -> _Extrusion:
 
     face = _shape(f"{where}: face", make_face)
 
-    def make_prisms() -> TopoDS_Shape:
-        normal = gp_Vec(_direction(plane.normal))
-        forward = normal.Multiplied(float(extrude.extent_one))
-        body = BRepPrimAPI_MakePrism(face, forward).Shape()
-        if extrude.extent_type == C.SYMMETRIC:
-            body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, forward.Reversed()).Shape()).Shape()
-        elif extrude.extent_type == C.TWO_SIDES:
-            backward = normal.Reversed().Multiplied(float(extrude.extent_two))
-            body = BRepAlgoAPI_Fuse(body, BRepPrimAPI_MakePrism(face, backward).Shape()).Shape()
-        return body
-
-    return _Extrusion(solid=_shape(f"{where}: extrude", make_prisms), face=face,
+    normal = gp_Vec(_direction(plane.normal))
+    forward = normal.Multiplied(float(extrude.extent_one))
+    what = f"{where}: extrude"
+    body = _nullable(what, lambda: BRepPrimAPI_MakePrism(face, forward).Shape(), lenient)
+    if extrude.extent_type in (C.SYMMETRIC, C.TWO_SIDES):
+        backward = (forward.Reversed() if extrude.extent_type == C.SYMMETRIC
+                    else normal.Reversed().Multiplied(float(extrude.extent_two)))
+        other = _nullable(what, lambda: BRepPrimAPI_MakePrism(face, backward).Shape(), lenient)
+        first, second = _operand(what, body), _operand(what, other)
+        body = _nullable(what, lambda: BRepAlgoAPI_Fuse(first, second).Shape(), lenient)
+    return _Extrusion(solid=body, face=face,
                       open_loops=[j for j, wire in enumerate(wires) if not BRep_Tool.IsClosed_s(wire)])
 
 
@@ -239,13 +262,20 @@ _BOOLEANS = {
 }
 
 
-def apply_boolean(operation: int, body: TopoDS_Shape, tool: TopoDS_Shape, where: str) -> TopoDS_Shape:
+def apply_boolean(operation: int, body: Optional[TopoDS_Shape], tool: Optional[TopoDS_Shape], where: str,
+                  lenient: bool = False) -> Optional[TopoDS_Shape]:
     """``body`` combined with ``tool`` by DeepCAD's boolean of ``operation`` (a new body is a
-    fuse, as in ``create_CAD``); KernelError naming ``where`` when OCCT fails."""
+    fuse, as in ``create_CAD``); KernelError naming ``where`` when OCCT fails. With ``lenient``
+    (see the module docstring) an unknown operation leaves ``body`` as it is, and a null result
+    comes back as None."""
     if operation not in _BOOLEANS:
+        if lenient:
+            return body
         raise KernelError(f"{where}: unknown operation {operation}")
     boolean = _BOOLEANS[operation]
-    return _shape(f"{where}: {C.EXTRUDE_OPERATIONS[operation]} boolean", lambda: boolean(body, tool).Shape())
+    what = f"{where}: {C.EXTRUDE_OPERATIONS[operation]} boolean"
+    first, second = _operand(what, body), _operand(what, tool)
+    return _nullable(what, lambda: boolean(first, second).Shape(), lenient)
 
 
 def count_solids(shape: TopoDS_Shape) -> int:
@@ -268,12 +298,14 @@ def shape_volume(shape: TopoDS_Shape) -> float:
     return float(props.Mass())
 
 
-def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
+def build_solid(program: ProgramGeom, strict: bool = False, lenient: bool = False) -> BuildResult:
     """Execute a program into a shape the way DeepCAD's ``create_CAD`` does.
 
     Raises KernelError when OCCT cannot build it (bad curve, disconnected wire, failed prism or
     boolean, empty program). With ``strict`` it also raises InvalidSolidError when the shape is
     not one valid solid with closed wires; otherwise that is reported in the BuildResult.
+    ``lenient``: ``create_CAD`` for any operation and extent code (module docstring); a null
+    final shape is returned as a null ``TopoDS_Shape`` with 0 solids.
     """
     if not program:
         raise KernelError("program has no extrusions")
@@ -282,16 +314,19 @@ def build_solid(program: ProgramGeom, strict: bool = False) -> BuildResult:
     body: Optional[TopoDS_Shape] = None
     for i, extrude in enumerate(program):
         where = f"extrusion {i}"
-        if extrude.operation not in _BOOLEANS:
+        if not lenient and extrude.operation not in _BOOLEANS:
             raise KernelError(f"{where}: unknown operation {extrude.operation}")
-        extrusion = _extrusion(extrude, where)
+        extrusion = _extrusion(extrude, where, lenient)
         extrusions.append(extrusion)
         if extrusion.open_loops:
             problems.append(f"{where}: open wire in loop(s) {extrusion.open_loops}")
             if strict:
                 raise InvalidSolidError(problems[0])
-        body = extrusion.solid if body is None else apply_boolean(extrude.operation, body, extrusion.solid, where)
-    assert body is not None
+        body = extrusion.solid if i == 0 else apply_boolean(extrude.operation, body, extrusion.solid, where, lenient)
+    if body is None:  # lenient only: pythonocc's create_CAD returns None
+        problems.append("OCCT returned a null shape")
+        return BuildResult(shape=TopoDS_Shape(), n_solids=0, valid=False,
+                           wires_closed=not any(e.open_loops for e in extrusions), reason="; ".join(problems))
     n_solids = count_solids(body)
     valid = is_valid(body)
     if not valid:
