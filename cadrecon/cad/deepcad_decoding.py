@@ -124,3 +124,16 @@ def deepcad_geometry(vec) -> ProgramGeom:
     lenient=True)``. Module level so worker processes can unpickle it as a job's decoder."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         return [extrude.to_geometry() for extrude in deepcad_program(vec)]
+
+
+def build_prediction(vec, strict: bool = False):
+    """A predicted vector -> :class:`~cadrecon.cad.kernel.BuildResult`, as an evaluation decides
+    it: DeepCAD's decoding and ``create_CAD`` (default), or with ``strict`` the strict decoder
+    (:meth:`CADSequence.from_vector`) and kernel. Raises CadError where the chosen decoding
+    fails ("create_CAD failed")."""
+    from cadrecon.cad.kernel import build_solid
+    from cadrecon.cad.sequence import vector_geometry
+
+    if strict:
+        return build_solid(vector_geometry(vec))
+    return build_solid(deepcad_geometry(vec), lenient=True)

@@ -12,18 +12,22 @@ from cadrecon.cad.constants import N_POINTS_EVAL
 
 
 def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = None, workers: int = 2,
-            seed: int = 0, timeout: float = 60.0, points: int = N_POINTS_EVAL) -> Dict[str, Any]:
+            seed: int = 0, timeout: float = 60.0, points: int = N_POINTS_EVAL, strict: bool = False) -> Dict[str, Any]:
     """DeepCAD's autoencoding protocol on a result folder of ``<id>_vec.h5`` files.
 
     ACC_cmd and ACC_param always (``evaluate_ae_acc.py``); with GT_PC, a root of GT point clouds
     in DeepCAD's ``pc_cad/<bucket>/<id>.ply`` layout, also the Chamfer distance (mean,
     10%-trimmed mean, median) and the invalid ratio (``evaluate_ae_cd.py``), built with WORKERS
-    processes (TIMEOUT seconds per shape) and seeded with SEED. The JSON goes to OUTPUT, with the
-    summary on stdout; without OUTPUT the JSON goes to stdout and the summary to stderr.
+    processes (TIMEOUT seconds per shape) and seeded with SEED. Predictions are decoded as
+    DeepCAD's script decodes them, so the invalid shapes are the ones it counts; --strict uses
+    cadrecon's strict decoder instead (out-of-range codes and malformed structure are invalid).
+    The JSON goes to OUTPUT, with the summary on stdout; without OUTPUT the JSON goes to stdout
+    and the summary to stderr.
     """
     from cadrecon.eval.deepcad import evaluate_results, format_report
 
-    report = evaluate_results(results, gt_pc, n_points=points, seed=seed, workers=workers, timeout_s=timeout)
+    report = evaluate_results(results, gt_pc, n_points=points, seed=seed, workers=workers, timeout_s=timeout,
+                              strict=strict)
     text = json.dumps(report, indent=2)
     if output is None:
         print(format_report(report), file=sys.stderr)
@@ -50,4 +54,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per shape (default: %(default)s)")
     parser.add_argument("--points", type=int, default=N_POINTS_EVAL,
                         help="points per side of the Chamfer distance (default: %(default)s)")
+    parser.add_argument("--strict", action="store_true",
+                        help="decode with cadrecon's strict decoder instead of DeepCAD's lenient one")
     parser.set_defaults(run=deepcad)

@@ -5,7 +5,10 @@
 * with a GT point-cloud root in DeepCAD's layout (``pc_cad/<bucket>/<id>.ply``, bucket = the
   first 4 digits of the 8-digit id), the Chamfer distance (mean, 10%-trimmed mean, median) and
   the invalid ratio as ``evaluation/evaluate_ae_cd.py`` (:mod:`cadrecon.metrics.reconstruction`),
-  seeded. A missing GT cloud counts as an invalid shape, as in DeepCAD.
+  seeded. A missing GT cloud counts as an invalid shape, as in DeepCAD. Predictions are decoded
+  and built as DeepCAD's script does for any codes (:mod:`cadrecon.cad.deepcad_decoding`; how
+  that differs from the strict decoder: ``DEEPCAD_DECODING.md`` beside this file), or with
+  ``strict`` by the strict decoder.
 
 ``gt_vec`` is read as ``test.py`` writes it, cut before the GT's EOS; a ``gt_vec`` that holds an
 EOS row is compared up to that row.
@@ -78,7 +81,7 @@ def _accuracy(out_vecs: List[np.ndarray], gt_vecs: List[np.ndarray]) -> Report:
 
 
 def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *, n_points: int, seed: int,
-                    workers: int, timeout_s: float, progress: bool) -> Report:
+                    workers: int, timeout_s: float, progress: bool, strict: bool) -> Report:
     import torch
     from tqdm import tqdm
 
@@ -98,7 +101,7 @@ def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *
                     file=sys.stderr, disable=not progress)
 
     scores = score_reconstructions(ids, out_vecs, clouds, n_points=n_points, seed=seed, workers=workers,
-                                   timeout_s=timeout_s, progress=bar)
+                                   timeout_s=timeout_s, progress=bar, strict=strict)
     chamfer, invalid = ChamferDistance(), InvalidRate()
     chamfer.update(torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64))
     invalid.update(torch.tensor([s.invalid for s in scores], dtype=torch.bool))
@@ -115,7 +118,8 @@ def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *
 
 
 def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_points: int = N_POINTS_EVAL,
-                     seed: int = 0, workers: int = 2, timeout_s: float = 60.0, progress: bool = True) -> Report:
+                     seed: int = 0, workers: int = 2, timeout_s: float = 60.0, progress: bool = True,
+                     strict: bool = False) -> Report:
     """The protocol on one result folder -> a JSON-ready dict.
 
     Keys: ``acc_cmd``, ``acc_param``, ``cd_mean``, ``cd_trimmed_mean``, ``cd_median``,
@@ -123,7 +127,9 @@ def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_p
     without ``gt_pc``; a value that is NaN by the protocol, such as ACC_param with a shape
     without any eligible row or the trimmed mean of fewer than 10 shapes, is null too), plus the
     tables ``per_command``, ``per_argument``, ``per_primitive``, ``n_acc_param_undefined`` and,
-    with ``gt_pc``, ``invalid_shapes`` (id -> reason) and ``chamfer`` (id -> distance or null).
+    with ``gt_pc``, ``invalid_shapes`` (id -> reason, starting with DeepCAD's outcome "create_CAD
+    failed" / "convert pc failed", or "missing GT point cloud", "timeout", "crashed") and
+    ``chamfer`` (id -> distance or null). ``decoding`` says which decoder built the predictions.
     """
     from cadrecon.cad.deepcad_io import RESULT_SUFFIX, iter_results
 
@@ -139,13 +145,13 @@ def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_p
         raise ResultFolderError(f"result folder {folder} holds no <id>{RESULT_SUFFIX} files")
 
     report: Report = {"results": str(folder), "gt_pc": None if gt_pc is None else str(gt_pc), "n": len(ids),
-                      "n_points": n_points, "seed": seed,
+                      "n_points": n_points, "seed": seed, "decoding": "strict" if strict else "deepcad",
                       "cd_mean": None, "cd_trimmed_mean": None, "cd_median": None,
                       "invalid_ratio": None, "n_invalid": None}
     report.update(_accuracy(out_vecs, gt_vecs))
     if gt_pc is not None:
         report.update(_reconstruction(ids, out_vecs, Path(gt_pc), n_points=n_points, seed=seed, workers=workers,
-                                      timeout_s=timeout_s, progress=progress))
+                                      timeout_s=timeout_s, progress=progress, strict=strict))
     return report
 
 

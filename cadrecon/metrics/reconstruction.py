@@ -12,8 +12,11 @@ order and the worker that handled the shape).
 
 A shape is invalid when its GT cloud is missing (as DeepCAD counts it), when the vector does not
 decode or build ("create_CAD failed"), or when the shape has no surface to sample ("convert pc
-failed"). As in DeepCAD there is no validity check on the solid itself: a shape that builds
-into several solids is sampled as it is.
+failed"), or when its build hangs past the timeout or crashes the worker. Decoding is DeepCAD's
+own (:mod:`cadrecon.cad.deepcad_decoding`), so these decisions are those of DeepCAD's script
+for any vector; ``strict=True`` uses the strict decoder instead, which rejects out-of-range
+codes and malformed structure that DeepCAD builds. As in DeepCAD there is no validity check on
+the solid itself: a shape that builds into several solids is sampled as it is.
 """
 
 from __future__ import annotations
@@ -25,7 +28,10 @@ from typing import Callable, Iterable, Iterator, List, Optional, Sequence
 import numpy as np
 
 from cadrecon.cad.constants import N_POINTS_EVAL
-from cadrecon.cad.sequence import vector_geometry
+from cadrecon.cad.errors import CadError
+
+# DeepCAD's two invalid outcomes, as evaluate_ae_cd.py prints them
+CREATE_FAILED, CONVERT_FAILED = "create_CAD failed", "convert pc failed"
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,31 @@ class ShapeScore:
     @property
     def invalid(self) -> bool:
         return self.chamfer is None
+
+
+@dataclass(frozen=True)
+class SampleJob:
+    """Build one predicted vector and sample it as ``evaluate_ae_cd.py``'s ``process_one``,
+    picklable for the kernel's worker pool. Called with ``(name, vec)``; returns
+    ``(CREATE_FAILED | CONVERT_FAILED, reason)`` or ``(None, points (n_points, 3))``."""
+
+    n_points: int = N_POINTS_EVAL
+    seed: int = 0
+    strict: bool = False
+
+    def __call__(self, task):
+        from cadrecon.cad.deepcad_decoding import build_prediction
+        from cadrecon.cad.mesh import sample_surface
+
+        _, vec = task
+        try:
+            built = build_prediction(vec, self.strict)
+        except CadError as error:
+            return CREATE_FAILED, str(error)
+        try:
+            return None, sample_surface(built.shape, self.n_points, self.seed)
+        except CadError as error:
+            return CONVERT_FAILED, str(error)
 
 
 def gt_subsample_seed(seed: int, shape_id: str) -> int:
@@ -57,6 +88,7 @@ def score_reconstructions(
     timeout_s: float = 60.0,
     pool=None,
     progress: Callable[[Iterable], Iterable] | None = None,
+    strict: bool = False,
 ) -> List[ShapeScore]:
     """One ``ShapeScore`` per shape, in input order.
 
@@ -65,8 +97,8 @@ def score_reconstructions(
     pool: a running :class:`cadrecon.cad.pool.WorkerPool` to reuse (e.g. across validation
     batches); otherwise one with ``workers`` processes and ``timeout_s`` per shape is started.
     progress: wraps the stream of finished shapes (e.g. a progress bar).
+    strict: decode with the strict decoder instead of DeepCAD's (module docstring).
     """
-    from cadrecon.cad.mesh import BuildJob
     from cadrecon.cad.pointcloud import chamfer_distance, normalize_prediction, subsample
     from cadrecon.cad.pool import WorkerPool
 
@@ -81,8 +113,7 @@ def score_reconstructions(
             tasks.append((shape_id, np.asarray(vec)))
             task_shape.append(index)
 
-    # The protocol samples whatever the kernel returns, valid solid or not.
-    job = BuildJob(n_points=n_points, seed=seed, require_valid=False, convert=vector_geometry)
+    job = SampleJob(n_points=n_points, seed=seed, strict=strict)
     own_pool = pool is None
     pool = WorkerPool(workers=workers, timeout_s=timeout_s) if own_pool else pool
     try:
@@ -90,10 +121,14 @@ def score_reconstructions(
         for result in (progress(finished) if progress is not None else finished):
             index = task_shape[result.index]
             shape_id = ids[index]
-            if not result.ok:
+            if not result.ok:  # timeout or crash (or a bug: anything but a CadError)
                 scores[index] = ShapeScore(shape_id, None, f"{result.status}: {result.reason}")
                 continue
-            predicted = normalize_prediction(result.value.points)
+            failure, value = result.value
+            if failure is not None:
+                scores[index] = ShapeScore(shape_id, None, f"{failure}: {value}")
+                continue
+            predicted = normalize_prediction(value)
             reference = subsample(gt_points[index], n_points, gt_subsample_seed(seed, shape_id))
             scores[index] = ShapeScore(shape_id, chamfer_distance(reference, predicted))
     finally:
