@@ -27,7 +27,10 @@ DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
 SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
 # acc_param_shapes: ACC_param only averages over shapes with a right curve/Ext command, and a
 # constant program has few of those; the share says on how many its ACC_param stands
-REPORTED = ("acc_cmd", "acc_param", "acc_param_shapes", "cd_mean", "cd_median", "invalid_ratio")
+# cd_* / invalid_ratio: DeepCAD's protocol; cadrille_*: the cadrille protocol (IoU, unit-cube CD, IR)
+REPORTED = ("acc_cmd", "acc_param", "acc_param_shapes", "cd_mean", "cd_median", "invalid_ratio",
+            "cadrille_iou_mean", "cadrille_cd_median", "cadrille_invalid_ratio")
+PROTOCOLS = ("deepcad", "cadrille")
 
 log = logging.getLogger("cadrecon.quickstart")
 
@@ -65,7 +68,7 @@ def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed
     from cadrecon.cad.deepcad_io import pad_vector
     from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 
-    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed)
+    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed, protocols=PROTOCOLS)
     try:
         for sample in split_samples(shards, "test"):
             metrics.update([program], torch.from_numpy(pad_vector(sample.cad))[None],

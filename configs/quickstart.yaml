@@ -64,6 +64,7 @@ model:
   beam_size: 8
   choose_buildable: true  # test/predict: the beam's most probable program that is a valid solid
   eval_geometry: true
+  protocols: [deepcad, cadrille]  # DeepCAD's CD / invalid ratio and cadrille's IoU / unit-cube CD / IR
   eval_workers: 2
 data:
   root: runs/quickstart/shards

@@ -24,7 +24,7 @@ from cadrecon.metrics.accuracy import (
     PrimitiveAccuracy,
     pad_programs,
 )
-from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, median, trimmed_mean
+from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, VolumetricIoU, median, trimmed_mean
 
 VARIANTS = ("exact", "shift2", "noisy")
 
@@ -206,6 +206,16 @@ def test_chamfer_summary_matches_deepcad_formulas(n: int) -> None:
         assert got["trimmed_mean"].item() == pytest.approx(trimmed, rel=1e-12)
 
 
+def test_volumetric_iou_means_the_defined_values_and_counts_the_rest() -> None:
+    iou = VolumetricIoU()
+    iou.update(torch.tensor([0.5, float("nan"), 1.0], dtype=torch.float64))
+    iou.update(torch.tensor([float("nan")], dtype=torch.float64))
+    result = iou.compute()
+    assert result["mean"].item() == pytest.approx(0.75) and result["invalid_ratio"].item() == 0.5
+    with pytest.raises(ValueError, match=">= 0"):
+        iou.update(torch.tensor([-0.1]))
+
+
 def test_chamfer_rejects_invalid_distances_and_invalid_rate_counts() -> None:
     with pytest.raises(ValueError, match="finite"):
         ChamferDistance().update(torch.tensor([1e-3, float("nan")]))
@@ -230,16 +240,18 @@ def _metric_set():
         "primitive": PrimitiveAccuracy(),
         "cd": ChamferDistance(),
         "invalid": InvalidRate(),
+        "iou": VolumetricIoU(),
     }
 
 
-def _feed(metrics, outs, gts, distances, invalid) -> None:
+def _feed(metrics, outs, gts, distances, invalid, ious) -> None:
     for out, gt in zip(outs, gts):
         for name in ("cmd", "param", "breakdown", "primitive"):
             metrics[name].update(pad_programs([out]), pad_programs([gt]))
     if len(distances):
         metrics["cd"].update(torch.as_tensor(distances))
     metrics["invalid"].update(torch.as_tensor(invalid, dtype=torch.bool))
+    metrics["iou"].update(torch.as_tensor(ious))
 
 
 def _results(metrics) -> dict[str, np.ndarray]:
@@ -279,13 +291,14 @@ def test_ddp_two_processes_equal_one(deepcad_fixtures: Path, tmp_path: Path) -> 
     rng = np.random.default_rng(0)
     distances = rng.gamma(2.0, 1e-3, size=23)
     invalid = rng.random(30) < 0.2
-    # (shapes, Chamfer distances, invalid flags) on rank 0; rank 1 gets the rest.
+    ious = np.where(invalid, np.nan, rng.random(30))  # NaN: no IoU
+    # (shapes, Chamfer distances, invalid flags, IoUs) on rank 0; rank 1 gets the rest.
     splits = {"halves": (4, 12, 16), "uneven": (1, 0, 4)}  # uneven: rank 0 has no valid shape at all
-    cases = {case: [(outs[:n], gts[:n], distances[:n_cd], invalid[:n_inv]),
-                    (outs[n:], gts[n:], distances[n_cd:], invalid[n_inv:])]
+    cases = {case: [(outs[:n], gts[:n], distances[:n_cd], invalid[:n_inv], ious[:n_inv]),
+                    (outs[n:], gts[n:], distances[n_cd:], invalid[n_inv:], ious[n_inv:])]
              for case, (n, n_cd, n_inv) in splits.items()}
     single = _metric_set()
-    _feed(single, outs, gts, distances, invalid)
+    _feed(single, outs, gts, distances, invalid, ious)
     expected = _results(single)
 
     import torch.multiprocessing as mp

@@ -20,12 +20,14 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
     assert set(written["model"]) == set(REPORTED) == set(written["baseline"])
     for scores in (written["model"], written["baseline"]):
         assert 0.0 <= scores["acc_cmd"] <= 1.0 and 0.0 <= scores["invalid_ratio"] <= 1.0
+        assert 0.0 <= scores["cadrille_invalid_ratio"] <= 1.0  # both protocols
     # the constant prediction is a training program: it always builds
     assert written["baseline"]["invalid_ratio"] == 0.0
     manifest = json.loads((out / "shards" / "manifest.json").read_text())
     assert sum(manifest["counts"].values()) == 40 and manifest["counts"]["test"] > 0
     report = (out / "report.md").read_text()
     assert "Most common training program" in report and "## Reconstructions" in report
+    assert "cadrille IoU" in report
     assert (out / "report.html").stat().st_size > 0
 
     shards = sorted(p.stat().st_mtime_ns for p in (out / "shards").glob("*.tar"))

@@ -22,6 +22,12 @@ METRIC_FORMATS = {
     "cd_trimmed_mean": ("Trimmed CD ×10³ ↓", 1e3, 3),
     "cd_median": ("Med CD ×10³ ↓", 1e3, 3),
     "invalid_ratio": ("IR % ↓", 100.0, 2),
+    # the cadrille protocol (cadrecon.metrics.cadrille): IoU, 8192-point unit-cube CD, its IR
+    "cadrille_iou_mean": ("cadrille IoU % ↑", 100.0, 2),
+    "cadrille_cd_mean": ("cadrille Mean CD ×10³ ↓", 1e3, 3),
+    "cadrille_cd_median": ("cadrille Med CD ×10³ ↓", 1e3, 3),
+    "cadrille_invalid_ratio": ("cadrille IR % ↓", 100.0, 2),
+    "cadrille_iou_invalid_ratio": ("cadrille no-IoU % ↓", 100.0, 2),
     "acc_line": ("Line", 100.0, 2),
     "acc_arc": ("Arc", 100.0, 2),
     "acc_circle": ("Circle", 100.0, 2),

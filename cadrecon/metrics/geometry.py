@@ -4,6 +4,7 @@
   gathers every shape) and reports DeepCAD's mean, 10%-trimmed mean and median. Values are
   unscaled, as DeepCAD's script prints them; tables usually show them x10^3.
 * ``InvalidRate``: the share of predictions that did not give a solid with sampled points.
+* ``VolumetricIoU``: the cadrille protocol's mean IoU (:mod:`cadrecon.metrics.cadrille`).
 """
 
 from __future__ import annotations
@@ -84,3 +85,35 @@ class InvalidRate(Metric):
 
     def compute(self) -> Tensor:
         return self.n_invalid.double() / self.n  # NaN before any update
+
+
+class VolumetricIoU(Metric):
+    """Mean volumetric IoU over the shapes where it is defined (cadrille's ``np.mean(iou)``).
+
+    ``update(iou)`` takes a (B,) float tensor with NaN where a shape has no IoU (invalid, or
+    cadrille's ``compute_iou`` returned None). ``compute()`` -> ``{"mean", "invalid_ratio"}``
+    (the share of shapes without an IoU). Sums and counts, so DDP reduces them exactly.
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.add_state("total", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("n_defined", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+        self.add_state("n", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, iou: Tensor) -> None:
+        iou = torch.as_tensor(iou, dtype=torch.float64).reshape(-1)
+        defined = ~torch.isnan(iou)
+        # not capped at 1: two coincident meshes can intersect in a hair more than their volume
+        if bool((iou[defined] < 0).any()) or not bool(torch.isfinite(iou[defined]).all()):
+            raise ValueError(f"IoU values must be finite and >= 0 (NaN: undefined), got {iou.tolist()}")
+        self.total += iou[defined].sum().to(self.total.device)
+        self.n_defined += int(defined.sum())
+        self.n += iou.numel()
+
+    def compute(self) -> Dict[str, Tensor]:
+        return {"mean": self.total / self.n_defined, "invalid_ratio": (self.n - self.n_defined).double() / self.n}

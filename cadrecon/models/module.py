@@ -64,7 +64,10 @@ class CadReconModule(pl.LightningModule):
         choose_buildable: at test and predict time, build the constrained beam's programs in the
             kernel and keep the most probable one that is a valid solid (``most_buildable``);
             costs up to ``beam_size`` kernel builds per sample. Validation keeps the plain beam.
-        eval_geometry: compute Chamfer distance and invalid rate at test time (builds solids).
+        eval_geometry: compute the geometric metrics at test time (builds solids).
+        protocols: which geometric protocols: ``deepcad`` (Chamfer distance, invalid ratio of
+            DeepCAD's evaluate_ae_cd.py) and/or ``cadrille`` (IoU, unit-cube Chamfer distance,
+            IR of cadrille's evaluate.py); see :mod:`cadrecon.metrics.suite`.
         eval_workers / eval_timeout_s / eval_seed: the solid-building pool and sampling seed.
     """
 
@@ -100,6 +103,7 @@ class CadReconModule(pl.LightningModule):
         eval_workers: int = 2,
         eval_timeout_s: float = 30.0,
         eval_seed: int = 0,
+        protocols: Sequence[str] = ("deepcad",),
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -213,7 +217,8 @@ class CadReconModule(pl.LightningModule):
         # Validation runs every epoch: sequence metrics only; the test adds the solids.
         self.val_metrics = ProgramMetrics(prefix="val/", geometry=False)
         self.test_metrics = ProgramMetrics(prefix="test/", geometry=hp.eval_geometry, workers=hp.eval_workers,
-                                           timeout_s=hp.eval_timeout_s, seed=hp.eval_seed)
+                                           timeout_s=hp.eval_timeout_s, seed=hp.eval_seed,
+                                           protocols=hp.protocols if hp.eval_geometry else ("deepcad",))
 
     def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False) -> List[np.ndarray]:
         """Logits -> one unpadded (N, 17) program per sample (constrained or argmax); with
