@@ -28,17 +28,54 @@ def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = N
 
     report = evaluate_results(results, gt_pc, n_points=points, seed=seed, workers=workers, timeout_s=timeout,
                               strict=strict)
+    _write(report, format_report(report), output)
+    return report
+
+
+def _write(report: Dict[str, Any], summary: str, output: Optional[str]) -> None:
+    """The JSON to OUTPUT and the summary to stdout, or without OUTPUT the JSON to stdout and
+    the summary to stderr."""
     text = json.dumps(report, indent=2)
     if output is None:
-        print(format_report(report), file=sys.stderr)
+        print(summary, file=sys.stderr)
         print(text)
-    else:
-        path = Path(output)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text + "\n")
-        print(format_report(report))
-        print(f"-> {path}")
+        return
+    path = Path(output)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text + "\n")
+    print(summary)
+    print(f"-> {path}")
+
+
+def cadrille(results: str, gt_mesh: str, output: Optional[str] = None, workers: int = 2, seed: int = 0,
+             timeout: float = 60.0, points: Optional[int] = None, strict: bool = False) -> Dict[str, Any]:
+    """The cadrille protocol (cadrille, CAD-Recode): IoU and the 8192-point unit-cube Chamfer
+    distance of each prediction against GT_MESH/<id>.stl, and the invalid ratio.
+
+    Predictions (out_vec of each <id>_vec.h5) are decoded as DeepCAD's script decodes them
+    (--strict: cadrecon's strict decoder), built by cadrecon's kernel, meshed finely with merged
+    vertices and moved into the unit cube (centred on the bounding box, scaled by the largest
+    extent, shifted by 0.5); GT meshes must be normalised the same way (cadrille's test meshes
+    are; `cadrecon eval gt-meshes` makes them from the result files). A shape whose prediction
+    or GT mesh is missing or broken is invalid, its reason in the JSON. Chamfer distances are
+    unscaled in the JSON (tables show them x10^3).
+    """
+    from cadrecon.eval.cadrille import evaluate_cadrille, format_report
+
+    report = evaluate_cadrille(results, gt_mesh, n_points=points, seed=seed, workers=workers, timeout_s=timeout,
+                               strict=strict)
+    _write(report, format_report(report), output)
     return report
+
+
+def gt_meshes(results: str, output: str) -> list:
+    """GT meshes for `cadrecon eval cadrille`: OUTPUT/<id>.stl from each result file's gt_vec,
+    built strictly, merged, in the unit cube exactly as predictions are normalised."""
+    from cadrecon.eval.cadrille import write_gt_meshes
+
+    failed = write_gt_meshes(results, output)
+    print(f"GT meshes -> {output}" + (f"; GT programs that do not build: {', '.join(failed)}" if failed else ""))
+    return failed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,3 +94,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--strict", action="store_true",
                         help="decode with cadrecon's strict decoder instead of DeepCAD's lenient one")
     parser.set_defaults(run=deepcad)
+
+    parser = subparsers.add_parser("cadrille", help="cadrille protocol (IoU, unit-cube Chamfer, IR) on a result folder",
+                                   description=cadrille.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="folder of <id>_vec.h5 files (out_vec, gt_vec)")
+    parser.add_argument("--gt-mesh", dest="gt_mesh", required=True, help="folder of GT meshes <id>.stl (unit cube)")
+    parser.add_argument("-o", "--output", default=None, help="JSON file to write (default: JSON on stdout)")
+    parser.add_argument("--workers", type=int, default=2, help="build processes (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="point sampling seed (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=60.0, help="seconds per shape (default: %(default)s)")
+    parser.add_argument("--points", type=int, default=None, help="points per surface (default: 8192)")
+    parser.add_argument("--strict", action="store_true",
+                        help="decode with cadrecon's strict decoder instead of DeepCAD's lenient one")
+    parser.set_defaults(run=cadrille)
+
+    parser = subparsers.add_parser("gt-meshes", help="GT meshes <id>.stl for `eval cadrille` from a result folder",
+                                   description=gt_meshes.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="folder of <id>_vec.h5 files (out_vec, gt_vec)")
+    parser.add_argument("-o", "--output", required=True, help="folder to write <id>.stl into")
+    parser.set_defaults(run=gt_meshes)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -40,6 +40,25 @@ def gt_cloud_path(pc_root: PathLike, shape_id: str) -> Path:
     """DeepCAD's GT location: ``pc_root/<id[:4]>/<id[:8]>.ply`` (``evaluate_ae_cd.py``)."""
     data_id = shape_id[:8]
     return Path(pc_root) / data_id[:4] / f"{data_id}.ply"
+
+
+def read_result_folder(results: PathLike) -> Tuple[List[str], List[np.ndarray], List[np.ndarray]]:
+    """(ids, out_vecs, gt_vecs) of every ``<id>_vec.h5`` in ``results``; ResultFolderError for a
+    missing or empty folder, MalformedSource naming the file for one that cannot be read (no
+    ``out_vec``, not HDF5)."""
+    from cadrecon.cad.deepcad_io import RESULT_SUFFIX, iter_results
+
+    folder = Path(results)
+    if not folder.is_dir():
+        raise ResultFolderError(f"result folder {folder} does not exist")
+    ids, out_vecs, gt_vecs = [], [], []
+    for shape_id, out_vec, gt_vec in iter_results(folder):
+        ids.append(shape_id)
+        out_vecs.append(out_vec)
+        gt_vecs.append(gt_vec)
+    if not ids:
+        raise ResultFolderError(f"result folder {folder} holds no <id>{RESULT_SUFFIX} files")
+    return ids, out_vecs, gt_vecs
 
 
 def _finite_or_none(value: float) -> Optional[float]:
@@ -131,19 +150,8 @@ def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_p
     failed" / "convert pc failed", or "missing GT point cloud", "timeout", "crashed") and
     ``chamfer`` (id -> distance or null). ``decoding`` says which decoder built the predictions.
     """
-    from cadrecon.cad.deepcad_io import RESULT_SUFFIX, iter_results
-
     folder = Path(results)
-    if not folder.is_dir():
-        raise ResultFolderError(f"result folder {folder} does not exist")
-    ids, out_vecs, gt_vecs = [], [], []
-    for shape_id, out_vec, gt_vec in iter_results(folder):
-        ids.append(shape_id)
-        out_vecs.append(out_vec)
-        gt_vecs.append(gt_vec)
-    if not ids:
-        raise ResultFolderError(f"result folder {folder} holds no <id>{RESULT_SUFFIX} files")
-
+    ids, out_vecs, gt_vecs = read_result_folder(folder)
     report: Report = {"results": str(folder), "gt_pc": None if gt_pc is None else str(gt_pc), "n": len(ids),
                       "n_points": n_points, "seed": seed, "decoding": "strict" if strict else "deepcad",
                       "cd_mean": None, "cd_trimmed_mean": None, "cd_median": None,

@@ -17,11 +17,16 @@ For each shape:
   squared nearest-neighbour distances both ways, summed. Unscaled: tables show it x10^3.
   Unlike cadrille, both draws are seeded (from the run's seed and the id), so runs repeat;
 * ``iou``: cadrille's ``compute_iou``: the intersection volume summed over every pair of
-  watertight parts (``split()``, which leaves out parts that are not watertight), divided by
-  the sum of the part volumes minus it. A mesh whose parts are all open has volume 0 (IoU 0
-  against a closed GT); where the boolean fails (a part that is watertight but not a volume,
-  e.g. inconsistent winding, or one that manifold rejects as self-intersecting) or the union
-  is empty, cadrille returns None and the shape counts as invalid for IoU, with the reason.
+  watertight parts, divided by the sum of the part volumes minus it. trimesh's ``split()``
+  first fills small holes (a missing triangle or planar side, ``repair=True``) and then leaves
+  out every part that is still open, so a mesh whose parts all stay open has volume 0 (IoU 0
+  against a closed GT). Where the boolean fails (a watertight part that is not a volume, e.g.
+  wound inside out, or one that manifold3d rejects) or the union is empty, cadrille's
+  ``compute_iou`` returns None: the shape has no IoU (``iou_reason`` says why) and counts in
+  ``iou_invalid_ratio``, while its Chamfer distance stands. Self-intersection is not checked,
+  as in cadrille: parts that overlap each other are each intersected with the GT, so their
+  overlap counts twice (two overlapping unit cubes shifted by 0.5 score IoU 1.0 against one of
+  them, not 0.67); the kernel's fuse makes such predictions rare.
 
 A shape is invalid (for both numbers) when its prediction does not build or mesh, when its
 GT mesh is missing or not a mesh (the reason says which file), or when the build times out.
