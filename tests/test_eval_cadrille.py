@@ -146,3 +146,23 @@ def test_test_time_metrics_report_both_protocols(deepcad_fixtures: Path) -> None
     assert flat["test/cadrille_iou_invalid_ratio"] == 0.5 and flat["test/cadrille_cd_median"] < 5e-4
     with pytest.raises(ValueError, match="protocols"):
         ProgramMetrics(protocols=("deepcad", "iou"))
+
+
+def test_prediction_writer_writes_deepcads_result_files(deepcad_fixtures: Path, tmp_path: Path) -> None:
+    from cadrecon.cad.deepcad_io import pad_vector, read_result
+    from cadrecon.eval.deepcad import evaluate_results
+    from cadrecon.eval.prediction_writer import DeepCADResultWriter
+
+    gts = [np.load(deepcad_fixtures / "reference" / "vec" / f"{i}.npy") for i in ("00000061", "00000131")]
+    short = gts[1][:3]  # a prediction that ends (no EOS) before the GT does
+    writer = DeepCADResultWriter(str(tmp_path / "results"))
+    writer.write_on_batch_end(None, None, {"id": ["0000/00000061", "00000131"], "programs": [gts[0], short]},
+                              None, {"cad": torch.from_numpy(np.stack([pad_vector(g) for g in gts]))}, 0)
+    out_vec, gt_vec = read_result(tmp_path / "results" / "00000061_vec.h5")
+    np.testing.assert_array_equal(out_vec, gts[0][:-1])  # cut before the GT's EOS, as test.py
+    np.testing.assert_array_equal(gt_vec, gts[0][:-1])
+    out_vec, gt_vec = read_result(tmp_path / "results" / "00000131_vec.h5")
+    assert out_vec.shape == gt_vec.shape == (len(gts[1]) - 1, 17)
+    np.testing.assert_array_equal(out_vec[3:, 0], 3)  # EOS after the prediction's own rows
+    report = evaluate_results(tmp_path / "results", progress=False)
+    assert report["n"] == 2 and report["acc_cmd"] < 1.0

@@ -58,14 +58,24 @@ def test_fit_then_test_writes_metrics_json(tiny_shards, tmp_path):
     _run(_fit_command(tiny_shards, tmp_path))
     last = tmp_path / "checkpoints" / "last.ckpt"
     assert last.is_file()
+    writer = ["--trainer.callbacks+=cadrecon.eval.prediction_writer.DeepCADResultWriter"]
     _run([*CLI, "test", "-c", QUICKSTART, "-c", TINY, f"--data.root={tiny_shards}",
           f"--trainer.default_root_dir={tmp_path}", f"--trainer.logger.init_args.save_dir={tmp_path}",
-          f"--ckpt_path={last}"])
+          f"--ckpt_path={last}", *writer, f"--trainer.callbacks.output_dir={tmp_path / 'test_results'}"])
     written = list(tmp_path.rglob("test_metrics.json"))
     assert len(written) == 1
     metrics = json.loads(written[0].read_text())
-    for key in ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio"):
+    for key in ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio",
+                "cadrille_iou_mean", "cadrille_cd_median", "cadrille_invalid_ratio"):  # both protocols
         assert key in metrics
+    # the same predictions as DeepCAD result files, from test and from predict
+    _run([*CLI, "predict", "-c", QUICKSTART, "-c", TINY, f"--data.root={tiny_shards}",
+          f"--trainer.default_root_dir={tmp_path}", f"--trainer.logger.init_args.save_dir={tmp_path}",
+          f"--ckpt_path={last}", *writer, f"--trainer.callbacks.output_dir={tmp_path / 'predict_results'}"])
+    tested = sorted(p.name for p in (tmp_path / "test_results").glob("*_vec.h5"))
+    assert tested and tested == sorted(p.name for p in (tmp_path / "predict_results").glob("*_vec.h5"))
+    report = _run([*CLI, "eval", "deepcad", "--results", str(tmp_path / "predict_results")]).stdout
+    assert json.loads(report)["n"] == len(tested)
     assert 0.0 <= metrics["acc_cmd"] <= 1.0
     assert 0.0 <= metrics["invalid_ratio"] <= 1.0
 

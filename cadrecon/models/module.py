@@ -260,8 +260,9 @@ class CadReconModule(pl.LightningModule):
         if self.trainer.state.fn == "validate" and self.trainer.is_global_zero:
             self._write_metrics_json("validate", results)
 
-    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        self._evaluate(batch, self.test_metrics, "test")
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> Dict[str, Any]:
+        # the decoded programs go to callbacks (e.g. a DeepCADResultWriter added on request)
+        return {"id": batch["id"], **self._evaluate(batch, self.test_metrics, "test")}
 
     def on_test_epoch_end(self) -> None:
         results = self.test_metrics.compute_flat()
