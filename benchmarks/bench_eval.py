@@ -1,14 +1,25 @@
-"""Evaluation benchmark: DeepCAD-protocol agreement and speed of the metrics and view selection.
+"""Evaluation benchmark: agreement of both protocols with their reference code, and speed of the
+metrics and view selection.
 
     python benchmarks/bench_eval.py [--out benchmarks/results/eval.md] [--shapes 4096]
+                                    [--cadrille-evaluate PATH/evaluate.py]
 
 * agreement: ``evaluate_results`` on every fixture result folder against DeepCAD's own
   ``*_acc_stat.txt`` (absolute difference of ACC_cmd / ACC_param); on ``exact`` with the reference
   GT clouds, the per-shape Chamfer distance x10^3 next to the one of DeepCAD's own reconstruction
-  (``reference/pc_vec``, mean over 5 GT subsamples);
-* speed: accuracy metrics (all four, batches of 64 padded to 60 rows) in shapes/s; Chamfer
-  scoring (build + sample + CD, 2 workers) in shapes/s on the 7 fixture shapes after the pool
-  is warm; GAD on 36 frames of 518x518 and on a 300-frame 256x256 video without cameras.
+  (``reference/pc_vec``, mean over 5 GT subsamples); on DeepCAD's 400 fuzz files, the invalid
+  decisions of DeepCAD's ``evaluate_ae_cd.py`` (``decisions.json``) next to ours, with DeepCAD's
+  decoding and with the strict decoder;
+* cadrille agreement (with ``--cadrille-evaluate``, the ``evaluate.py`` of col14m/cadrille, whose
+  functions are imported, not copied): on the fixture predictions against GT meshes made from
+  their GT programs, our ``volumetric_iou`` / ``chamfer_8192`` next to cadrille's ``compute_iou`` /
+  ``compute_chamfer_distance`` on the same meshes, and cadrille's IoU on the mesh its own
+  pipeline makes (cadquery ``tessellate(0.001, 0.1)``, STL round trip, its normalisation);
+* speed: accuracy metrics (all four, batches of 64 padded to 60 rows) in shapes/s; the geometric
+  protocols (build + sample + distances, warm pool of 2 workers) in shapes/s on the fixture
+  results and the fuzz files: the code before DeepCAD's decoding (strict ``BuildJob``) beside the
+  deepcad protocol, its ``--strict`` variant and the cadrille protocol, in the same run; GAD on
+  36 frames of 518x518 and on a 300-frame 256x256 video without cameras.
 """
 
 from __future__ import annotations
@@ -18,6 +29,7 @@ import datetime
 import os
 import platform
 import re
+import tempfile
 import time
 from pathlib import Path
 
@@ -68,6 +80,168 @@ def chamfer_agreement_and_speed() -> list[str]:
     return rows
 
 
+def _results(folder: Path):
+    from cadrecon.cad.deepcad_io import iter_results
+
+    ids, outs, gts = zip(*iter_results(folder))
+    return list(ids), list(outs), list(gts)
+
+
+def _gt_clouds(ids):
+    from cadrecon.cad.pointcloud import read_point_cloud
+
+    clouds = {i: read_point_cloud(FIXTURES / "reference" / "pc_gt" / f"{i}.ply") for i in {x[:8] for x in ids}}
+    return [clouds[i[:8]] for i in ids]
+
+
+def fuzz_agreement() -> list[str]:
+    import json
+
+    from cadrecon.metrics.reconstruction import CONVERT_FAILED, CREATE_FAILED, score_reconstructions
+
+    folder = FIXTURES / "fuzz"
+    expected = json.loads((folder / "decisions.json").read_text())
+    ids, outs, _ = _results(folder)
+    clouds = _gt_clouds(ids)
+    rows = ["| decisions of | ok | create_CAD failed | convert pc failed | other | files that differ from DeepCAD's |",
+            "|---|---|---|---|---|---|"]
+    counts = {o: sum(v == o for v in expected.values()) for o in ("ok", CREATE_FAILED, CONVERT_FAILED)}
+    rows.append(f"| DeepCAD's evaluate_ae_cd.py (decisions.json) | {counts['ok']} | {counts[CREATE_FAILED]} "
+                f"| {counts[CONVERT_FAILED]} | 0 | - |")
+    for label, strict in (("cadrecon, DeepCAD's decoding (default)", False), ("cadrecon, --strict", True)):
+        scores = score_reconstructions(ids, outs, clouds, strict=strict)
+        decided = {s.id: "ok" if not s.invalid else next((o for o in (CREATE_FAILED, CONVERT_FAILED)
+                                                          if s.reason.startswith(o)), "other") for s in scores}
+        got = {o: sum(v == o for v in decided.values()) for o in ("ok", CREATE_FAILED, CONVERT_FAILED, "other")}
+        rows.append(f"| {label} | {got['ok']} | {got[CREATE_FAILED]} | {got[CONVERT_FAILED]} | {got['other']} "
+                    f"| {sum(decided[k] != v for k, v in expected.items())} |")
+    return rows
+
+
+def _old_scoring(ids, outs, clouds, pool, seed: int = 0) -> int:
+    """Chamfer scoring as it was before DeepCAD's decoding: the strict decoder through BuildJob."""
+    from cadrecon.cad.mesh import BuildJob
+    from cadrecon.cad.pointcloud import chamfer_distance, normalize_prediction, subsample
+    from cadrecon.cad.sequence import vector_geometry
+    from cadrecon.metrics.reconstruction import gt_subsample_seed
+
+    job = BuildJob(n_points=2000, seed=seed, require_valid=False, convert=vector_geometry)
+    valid = 0
+    for result in pool.imap_unordered(job, list(zip(ids, outs))):
+        if result.ok:
+            k = result.index
+            chamfer_distance(subsample(clouds[k], 2000, gt_subsample_seed(seed, ids[k])),
+                             normalize_prediction(result.value.points))
+            valid += 1
+    return valid
+
+
+def protocol_speed() -> list[str]:
+    from cadrecon.cad.pool import WorkerPool
+    from cadrecon.eval.cadrille import write_gt_meshes, gt_mesh_path
+    from cadrecon.metrics.cadrille import score_cadrille
+    from cadrecon.metrics.reconstruction import score_reconstructions
+
+    rows = ["| shapes | path | shapes/s wall | ms per shape | invalid |", "|---|---|---|---|---|"]
+    for label, folder in (("7 fixture results (exact + shift2 + noisy = 21)", None), ("400 fuzz files", FIXTURES / "fuzz")):
+        if folder is None:
+            parts = [_results(FIXTURES / "eval" / v) for v in ("exact", "shift2", "noisy")]
+            ids = [f"{i}" for p in parts for i in p[0]]
+            outs, gts = [o for p in parts for o in p[1]], [g for p in parts for g in p[2]]
+        else:
+            ids, outs, gts = _results(folder)
+        clouds = _gt_clouds(ids)
+        with tempfile.TemporaryDirectory() as tmp:
+            write_gt_meshes(FIXTURES / "eval" / "exact", tmp)
+            meshes = [str(gt_mesh_path(tmp, i[:8])) for i in ids]
+            with WorkerPool(workers=2) as pool:
+                score_reconstructions(ids[:4], outs[:4], clouds[:4], pool=pool)  # warm the workers
+                paths = [
+                    ("before (strict decoder, BuildJob)", lambda: len(ids) - _old_scoring(ids, outs, clouds, pool)),
+                    ("deepcad protocol", lambda: sum(s.invalid for s in score_reconstructions(ids, outs, clouds, pool=pool))),
+                    ("deepcad protocol --strict", lambda: sum(s.invalid for s in score_reconstructions(
+                        ids, outs, clouds, pool=pool, strict=True))),
+                    ("cadrille protocol (8192 points, IoU)", lambda: sum(s.invalid for s in score_cadrille(
+                        ids, outs, meshes, pool=pool))),
+                ]
+                for name, run in paths:
+                    start = time.perf_counter()
+                    n_invalid = run()
+                    elapsed = time.perf_counter() - start
+                    rows.append(f"| {label} | {name} | {len(ids) / elapsed:.1f} | {elapsed / len(ids) * 1e3:.0f} "
+                                f"| {n_invalid} |")
+    return rows
+
+
+def cadrille_agreement(evaluate_py: Path) -> list[str]:
+    """Our IoU / CD against cadrille's own functions on the same meshes (see the module docstring)."""
+    import importlib.util
+
+    import cadquery as cq
+    import trimesh
+
+    from cadrecon.cad.deepcad_decoding import build_prediction
+    from cadrecon.cad.errors import CadError
+    from cadrecon.metrics.cadrille import chamfer_8192, program_volume_mesh, volumetric_iou
+
+    spec = importlib.util.spec_from_file_location("cadrille_evaluate", evaluate_py)
+    cadrille = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cadrille)
+
+    def cadrille_pipeline_mesh(vec, tmp: Path):
+        """What cadrille's run_cd_single makes of the same solid: its tessellation, STL, normalisation."""
+        mesh = cadrille.compound_to_mesh(cq.Shape.cast(build_prediction(vec).shape))
+        mesh.export(str(tmp / "pred.stl"))
+        mesh = trimesh.load_mesh(str(tmp / "pred.stl"))
+        mesh.apply_translation(-(mesh.bounds[0] + mesh.bounds[1]) / 2.0)
+        extent = np.max(mesh.extents)
+        if extent > 1e-7:
+            mesh.apply_scale(1.0 / extent)
+        mesh.apply_translation([0.5, 0.5, 0.5])
+        return mesh
+
+    rows = ["| result | IoU ours | IoU cadrille, same meshes | IoU cadrille, its mesh pipeline "
+            "| CD x10^3 ours (seeds 0-4: mean ± std) | CD x10^3 cadrille (5 draws: mean ± std) |",
+            "|---|---|---|---|---|---|"]
+    iou_diffs, pipeline_diffs, cd_gaps, cd_noise = [], [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for variant in ("exact", "shift2", "noisy"):
+            ids, outs, gts = _results(FIXTURES / "eval" / variant)
+            for shape_id, out, gt in zip(ids, outs, gts):
+                gt_mesh = program_volume_mesh(gt, strict=True)
+                try:
+                    pred_mesh = program_volume_mesh(out)
+                except CadError:
+                    rows.append(f"| {variant}/{shape_id} | invalid | | | | |")
+                    continue
+                ours, _ = volumetric_iou(gt_mesh, pred_mesh)
+                theirs = cadrille.compute_iou(gt_mesh, pred_mesh)
+                pipeline = cadrille.compute_iou(gt_mesh, cadrille_pipeline_mesh(out, Path(tmp)))
+                if ours is not None and theirs is not None:
+                    iou_diffs.append(abs(ours - theirs))
+                if ours is not None and pipeline is not None:
+                    pipeline_diffs.append(abs(ours - pipeline))
+                cd_ours = [chamfer_8192(gt_mesh, pred_mesh, 8192, seed) * 1e3 for seed in range(5)]
+                cd_theirs = []
+                for seed in range(5):
+                    np.random.seed(seed)  # cadrille samples with numpy's global generator
+                    cd_theirs.append(cadrille.compute_chamfer_distance(gt_mesh, pred_mesh, 8192) * 1e3)
+                cd_gaps.append(abs(np.mean(cd_ours) - np.mean(cd_theirs)))
+                cd_noise.append(np.std(cd_ours))
+
+                def show(value):
+                    return "None" if value is None else f"{value:.6f}"
+
+                rows.append(f"| {variant}/{shape_id} | {show(ours)} | {show(theirs)} | {show(pipeline)} "
+                            f"| {np.mean(cd_ours):.4f} ± {np.std(cd_ours):.4f} "
+                            f"| {np.mean(cd_theirs):.4f} ± {np.std(cd_theirs):.4f} |")
+    rows += ["", f"Largest |IoU ours - IoU cadrille| on the same meshes: {max(iou_diffs):.2e} "
+                 f"({len(iou_diffs)} shapes); against cadrille's own mesh pipeline: {max(pipeline_diffs):.2e}. "
+                 f"Chamfer: largest gap of the 5-draw means {max(cd_gaps):.4f} x10^-3, sampling noise (std of "
+                 f"one draw) median {np.median(cd_noise):.4f}, largest {max(cd_noise):.4f} x10^-3."]
+    return rows
+
+
 def accuracy_speed(n_shapes: int) -> str:
     from cadrecon.cad.deepcad_io import iter_results
     from cadrecon.metrics.accuracy import (CommandAccuracy, CommandBreakdown, ParameterAccuracy,
@@ -113,16 +287,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "eval.md"))
     parser.add_argument("--shapes", type=int, default=4096)
+    parser.add_argument("--cadrille-evaluate", type=Path, default=None,
+                        help="col14m/cadrille's evaluate.py, for the cadrille agreement section")
     args = parser.parse_args()
     torch.set_num_threads(1)
     load = os.getloadavg()[0]
     lines = [f"# Evaluation benchmark ({datetime.date.today()})", "",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads 1, "
              f"load average at start {load:.1f} (the cores are shared; speeds are lower bounds).",
-             "Command: `python benchmarks/bench_eval.py`", "", "## DeepCAD ACC agreement", ""]
+             f"Command: `python benchmarks/bench_eval.py"
+             f"{' --cadrille-evaluate ' + str(args.cadrille_evaluate) if args.cadrille_evaluate else ''}`",
+             "", "## DeepCAD ACC agreement", ""]
     lines += acc_agreement()
     lines += ["", "## Chamfer distance on `exact` against DeepCAD's own reconstruction", ""]
     lines += chamfer_agreement_and_speed()
+    lines += ["", "## Invalid decisions on DeepCAD's 400 fuzz files", ""]
+    lines += fuzz_agreement()
+    if args.cadrille_evaluate is not None:
+        lines += ["", "## cadrille protocol against cadrille's evaluate.py", ""]
+        lines += cadrille_agreement(args.cadrille_evaluate)
+    lines += ["", "## Speed of the geometric protocols (same run, warm pool of 2 workers)", ""]
+    lines += protocol_speed()
     lines += ["", "## Speed", "", accuracy_speed(args.shapes), ""]
     lines += [f"- {row}" for row in selection_speed()]
     text = "\n".join(lines) + "\n"
