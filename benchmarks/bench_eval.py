@@ -136,40 +136,74 @@ def _old_scoring(ids, outs, clouds, pool, seed: int = 0) -> int:
     return valid
 
 
-def protocol_speed() -> list[str]:
+def protocol_speed(rounds: int = 3) -> list[str]:
+    """Each path over the same shapes, interleaved for ``rounds`` rounds (the machine is shared:
+    the best round of each path is the least disturbed one)."""
     from cadrecon.cad.pool import WorkerPool
-    from cadrecon.eval.cadrille import write_gt_meshes, gt_mesh_path
+    from cadrecon.eval.cadrille import gt_mesh_path, write_gt_meshes
     from cadrecon.metrics.cadrille import score_cadrille
     from cadrecon.metrics.reconstruction import score_reconstructions
 
-    rows = ["| shapes | path | shapes/s wall | ms per shape | invalid |", "|---|---|---|---|---|"]
-    for label, folder in (("7 fixture results (exact + shift2 + noisy = 21)", None), ("400 fuzz files", FIXTURES / "fuzz")):
+    rows = [f"| shapes | path | shapes/s wall (best of {rounds}) | ms per shape | invalid |", "|---|---|---|---|---|"]
+    for label, folder in (("21 fixture results (exact, shift2, noisy)", None), ("400 fuzz files", FIXTURES / "fuzz")):
         if folder is None:
             parts = [_results(FIXTURES / "eval" / v) for v in ("exact", "shift2", "noisy")]
-            ids = [f"{i}" for p in parts for i in p[0]]
-            outs, gts = [o for p in parts for o in p[1]], [g for p in parts for g in p[2]]
+            ids, outs = [i for p in parts for i in p[0]], [o for p in parts for o in p[1]]
         else:
-            ids, outs, gts = _results(folder)
+            ids, outs, _ = _results(folder)
         clouds = _gt_clouds(ids)
         with tempfile.TemporaryDirectory() as tmp:
             write_gt_meshes(FIXTURES / "eval" / "exact", tmp)
             meshes = [str(gt_mesh_path(tmp, i[:8])) for i in ids]
             with WorkerPool(workers=2) as pool:
                 score_reconstructions(ids[:4], outs[:4], clouds[:4], pool=pool)  # warm the workers
-                paths = [
-                    ("before (strict decoder, BuildJob)", lambda: len(ids) - _old_scoring(ids, outs, clouds, pool)),
-                    ("deepcad protocol", lambda: sum(s.invalid for s in score_reconstructions(ids, outs, clouds, pool=pool))),
-                    ("deepcad protocol --strict", lambda: sum(s.invalid for s in score_reconstructions(
-                        ids, outs, clouds, pool=pool, strict=True))),
-                    ("cadrille protocol (8192 points, IoU)", lambda: sum(s.invalid for s in score_cadrille(
-                        ids, outs, meshes, pool=pool))),
-                ]
-                for name, run in paths:
-                    start = time.perf_counter()
-                    n_invalid = run()
-                    elapsed = time.perf_counter() - start
-                    rows.append(f"| {label} | {name} | {len(ids) / elapsed:.1f} | {elapsed / len(ids) * 1e3:.0f} "
-                                f"| {n_invalid} |")
+                paths = {
+                    "before (strict decoder, BuildJob)": lambda: len(ids) - _old_scoring(ids, outs, clouds, pool),
+                    "deepcad protocol": lambda: sum(s.invalid for s in score_reconstructions(ids, outs, clouds,
+                                                                                             pool=pool)),
+                    "deepcad protocol --strict": lambda: sum(s.invalid for s in score_reconstructions(
+                        ids, outs, clouds, pool=pool, strict=True)),
+                    "cadrille protocol (8192 points, IoU)": lambda: sum(s.invalid for s in score_cadrille(
+                        ids, outs, meshes, pool=pool)),
+                }
+                best = {name: float("inf") for name in paths}
+                invalid = {}
+                for _ in range(rounds):
+                    for name, run in paths.items():
+                        start = time.perf_counter()
+                        invalid[name] = run()
+                        best[name] = min(best[name], time.perf_counter() - start)
+        for name, elapsed in best.items():
+            rows.append(f"| {label} | {name} | {len(ids) / elapsed:.1f} | {elapsed / len(ids) * 1e3:.0f} "
+                        f"| {invalid[name]} |")
+    return rows
+
+
+def deepcad_cd_agreement(stats: Path) -> list[str]:
+    """``evaluate_results`` on each fixture folder beside DeepCAD's own ``evaluate_ae_cd.py``
+    output for it (``stats/<variant>_pc_stat.txt``): invalid shapes and CD statistics."""
+    from cadrecon.eval.deepcad import evaluate_results
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "0000"
+        root.mkdir()
+        for ply in (FIXTURES / "reference" / "pc_gt").glob("*.ply"):
+            (root / ply.name).symlink_to(ply)
+        rows = ["| folder | invalid (DeepCAD / ours / --strict) | same invalid ids | mean CD x10^3 DeepCAD / ours "
+                "| median CD x10^3 DeepCAD / ours |", "|---|---|---|---|---|"]
+        for variant in ("exact", "shift2", "noisy"):
+            text = (stats / f"{variant}_pc_stat.txt").read_text()
+            theirs_invalid = set(re.findall(r"^\d+\t(\d{8})\S*\tNone$", text, flags=re.M))
+            mean = float(re.search(r"avg dist: (\S+)", text).group(1))
+            med = float(re.search(r"med dist: (\S+)", text).group(1))
+            ours = evaluate_results(FIXTURES / "eval" / variant, Path(tmp), progress=False)
+            strict = evaluate_results(FIXTURES / "eval" / variant, Path(tmp), progress=False, strict=True)
+            rows.append(f"| {variant} | {len(theirs_invalid)} / {ours['n_invalid']} / {strict['n_invalid']} "
+                        f"| {'yes' if set(ours['invalid_shapes']) == theirs_invalid else 'NO'} "
+                        f"| {mean * 1e3:.3f} / {ours['cd_mean'] * 1e3:.3f} | {med * 1e3:.3f} / {ours['cd_median'] * 1e3:.3f} |")
+    rows += ["", "DeepCAD's script draws its GT subsample and its prediction points unseeded; ours are seeded "
+                 "(seed 0), so the CD statistics agree up to that sampling noise (per shape about 1-3%, "
+                 "the `exact` table above)."]
     return rows
 
 
@@ -226,8 +260,9 @@ def cadrille_agreement(evaluate_py: Path) -> list[str]:
                 for seed in range(5):
                     np.random.seed(seed)  # cadrille samples with numpy's global generator
                     cd_theirs.append(cadrille.compute_chamfer_distance(gt_mesh, pred_mesh, 8192) * 1e3)
-                cd_gaps.append(abs(np.mean(cd_ours) - np.mean(cd_theirs)))
-                cd_noise.append(np.std(cd_ours))
+                noise = max(np.std(cd_ours), np.std(cd_theirs))
+                cd_gaps.append(abs(np.mean(cd_ours) - np.mean(cd_theirs)) / (noise * np.sqrt(2 / 5)))
+                cd_noise.append(np.std(cd_ours) / np.mean(cd_ours))
 
                 def show(value):
                     return "None" if value is None else f"{value:.6f}"
@@ -237,8 +272,9 @@ def cadrille_agreement(evaluate_py: Path) -> list[str]:
                             f"| {np.mean(cd_theirs):.4f} ± {np.std(cd_theirs):.4f} |")
     rows += ["", f"Largest |IoU ours - IoU cadrille| on the same meshes: {max(iou_diffs):.2e} "
                  f"({len(iou_diffs)} shapes); against cadrille's own mesh pipeline: {max(pipeline_diffs):.2e}. "
-                 f"Chamfer: largest gap of the 5-draw means {max(cd_gaps):.4f} x10^-3, sampling noise (std of "
-                 f"one draw) median {np.median(cd_noise):.4f}, largest {max(cd_noise):.4f} x10^-3."]
+                 f"Chamfer: the gap between the two 5-draw means is at most {max(cd_gaps):.1f} times the "
+                 f"standard error of that gap (std of one draw x sqrt(2/5)); the sampling noise of one draw "
+                 f"is {np.median(cd_noise):.1%} of the distance in the median shape, {max(cd_noise):.1%} at most."]
     return rows
 
 
@@ -289,6 +325,9 @@ def main() -> None:
     parser.add_argument("--shapes", type=int, default=4096)
     parser.add_argument("--cadrille-evaluate", type=Path, default=None,
                         help="col14m/cadrille's evaluate.py, for the cadrille agreement section")
+    parser.add_argument("--deepcad-stats", type=Path, default=None,
+                        help="folder of <variant>_pc_stat.txt that DeepCAD's evaluate_ae_cd.py wrote for the "
+                             "fixture folders exact, shift2, noisy")
     args = parser.parse_args()
     torch.set_num_threads(1)
     load = os.getloadavg()[0]
@@ -296,11 +335,15 @@ def main() -> None:
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads 1, "
              f"load average at start {load:.1f} (the cores are shared; speeds are lower bounds).",
              f"Command: `python benchmarks/bench_eval.py"
-             f"{' --cadrille-evaluate ' + str(args.cadrille_evaluate) if args.cadrille_evaluate else ''}`",
+             f"{' --cadrille-evaluate ' + str(args.cadrille_evaluate) if args.cadrille_evaluate else ''}"
+             f"{' --deepcad-stats ' + str(args.deepcad_stats) if args.deepcad_stats else ''}`",
              "", "## DeepCAD ACC agreement", ""]
     lines += acc_agreement()
     lines += ["", "## Chamfer distance on `exact` against DeepCAD's own reconstruction", ""]
     lines += chamfer_agreement_and_speed()
+    if args.deepcad_stats is not None:
+        lines += ["", "## Invalid shapes and CD against DeepCAD's evaluate_ae_cd.py on the fixture folders", ""]
+        lines += deepcad_cd_agreement(args.deepcad_stats)
     lines += ["", "## Invalid decisions on DeepCAD's 400 fuzz files", ""]
     lines += fuzz_agreement()
     if args.cadrille_evaluate is not None:
