@@ -179,6 +179,32 @@ def protocol_speed(rounds: int = 3) -> list[str]:
     return rows
 
 
+def decoding_cost_serial() -> str:
+    """Where the deepcad protocol's extra time goes, in one process over the fuzz files: the shapes
+    both decoders build, and the ones only DeepCAD's decoding builds."""
+    from cadrecon.metrics.reconstruction import SampleJob
+
+    ids, outs, _ = _results(FIXTURES / "fuzz")
+    lenient, strict = SampleJob(), SampleJob(strict=True)
+    lenient(("warm-up", outs[0]))
+    strict(("warm-up", outs[0]))
+    both, only_lenient = [0, 0.0, 0.0], [0, 0.0]
+    for shape_id, vec in zip(ids, outs):
+        start = time.perf_counter()
+        lenient_failed = lenient((shape_id, vec))[0]
+        lenient_s = time.perf_counter() - start
+        start = time.perf_counter()
+        strict_failed = strict((shape_id, vec))[0]
+        strict_s = time.perf_counter() - start
+        if lenient_failed is None and strict_failed is None:
+            both = [both[0] + 1, both[1] + lenient_s, both[2] + strict_s]
+        elif lenient_failed is None:
+            only_lenient = [only_lenient[0] + 1, only_lenient[1] + lenient_s]
+    return (f"One process, fuzz files: the {both[0]} shapes both decoders build take {both[1]:.2f} s with DeepCAD's "
+            f"decoding and {both[2]:.2f} s with the strict one; the {only_lenient[0]} shapes only DeepCAD's decoding "
+            f"builds (and DeepCAD samples) add {only_lenient[1]:.2f} s.")
+
+
 def deepcad_cd_agreement(stats: Path) -> list[str]:
     """``evaluate_results`` on each fixture folder beside DeepCAD's own ``evaluate_ae_cd.py``
     output for it (``stats/<variant>_pc_stat.txt``): invalid shapes and CD statistics."""
@@ -351,6 +377,7 @@ def main() -> None:
         lines += cadrille_agreement(args.cadrille_evaluate)
     lines += ["", "## Speed of the geometric protocols (same run, warm pool of 2 workers)", ""]
     lines += protocol_speed()
+    lines += ["", decoding_cost_serial()]
     lines += ["", "## Speed", "", accuracy_speed(args.shapes), ""]
     lines += [f"- {row}" for row in selection_speed()]
     text = "\n".join(lines) + "\n"

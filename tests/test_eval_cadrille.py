@@ -65,9 +65,10 @@ def test_bad_gt_meshes_make_their_shape_invalid_and_the_rest_is_evaluated(deepca
     assert all(report["iou"][k] is not None for k in report["iou"] if k not in ("00000007", "00000061"))
 
 
+@pytest.mark.parametrize("command", ["deepcad", "cadrille"])
 @pytest.mark.parametrize("case", ["empty folder", "no out_vec", "no gt folder"])
-def test_bad_result_folders_exit_2_naming_the_file(tmp_path: Path, gt_meshes: Path, case: str,
-                                                   capsys: pytest.CaptureFixture) -> None:
+def test_bad_result_folders_exit_2_naming_the_file(deepcad_fixtures: Path, tmp_path: Path, gt_meshes: Path,
+                                                   case: str, command: str, capsys: pytest.CaptureFixture) -> None:
     results = tmp_path / "results"
     results.mkdir()
     gt = gt_meshes
@@ -79,8 +80,10 @@ def test_bad_result_folders_exit_2_naming_the_file(tmp_path: Path, gt_meshes: Pa
     elif case == "no gt folder":
         gt = tmp_path / "missing"
         named = str(gt)
+        shutil.copy(deepcad_fixtures / "eval" / "exact" / "00000007_vec.h5", results)
+    gt_option = ["--gt-mesh", str(gt)] if command == "cadrille" else ["--gt-pc", str(gt)]
     with pytest.raises(SystemExit) as exit_info:
-        main(["eval", "cadrille", "--results", str(results), "--gt-mesh", str(gt)])
+        main(["eval", command, "--results", str(results), *gt_option])
     assert exit_info.value.code == 2
     error = capsys.readouterr().err
     assert named in error and "Traceback" not in error

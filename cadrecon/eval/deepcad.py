@@ -169,7 +169,7 @@ def format_report(report: Report) -> str:
     def number(value: Optional[float], scale: float = 1.0, digits: int = 4) -> str:
         return "n/a" if value is None else f"{value * scale:.{digits}f}"
 
-    lines = [f"DeepCAD protocol on {report['results']} ({report['n']} shapes)",
+    lines = [f"DeepCAD protocol on {report['results']} ({report['n']} shapes, {report['decoding']} decoding)",
              f"  ACC_cmd   {number(report['acc_cmd'], 100, 2)} %",
              f"  ACC_param {number(report['acc_param'], 100, 2)} %"
              + (f"  ({report['n_acc_param_undefined']} shapes without an eligible row: NaN as DeepCAD)"
