@@ -363,7 +363,15 @@ def main() -> None:
              f"Command: `python benchmarks/bench_eval.py"
              f"{' --cadrille-evaluate ' + str(args.cadrille_evaluate) if args.cadrille_evaluate else ''}"
              f"{' --deepcad-stats ' + str(args.deepcad_stats) if args.deepcad_stats else ''}`",
-             "", "## DeepCAD ACC agreement", ""]
+             ""]
+    if args.cadrille_evaluate is not None or args.deepcad_stats is not None:
+        lines += ["Reference code: `--cadrille-evaluate` is `evaluate.py` of col14m/cadrille (commit 68e79b7) as "
+                  "fetched; `--deepcad-stats` holds the `<variant>_pc_stat.txt` that DeepCAD's own "
+                  "`evaluation/evaluate_ae_cd.py` (ChrisWu1997/DeepCAD f7b3507, run through "
+                  "`../shared/tools/deepcad-reference/setup.sh`) wrote for copies of "
+                  "`../shared/fixtures/deepcad/eval/{exact,shift2,noisy}`, with `data/pc_cad/0000` linking "
+                  "`reference/pc_gt`: `python evaluate_ae_cd.py --src COPY/VARIANT` in its `evaluation/`.", ""]
+    lines += ["## DeepCAD ACC agreement", ""]
     lines += acc_agreement()
     lines += ["", "## Chamfer distance on `exact` against DeepCAD's own reconstruction", ""]
     lines += chamfer_agreement_and_speed()
