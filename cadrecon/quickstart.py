@@ -28,7 +28,10 @@ DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
 SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
 # acc_param_shapes: ACC_param only averages over shapes with a right curve/Ext command, and a
 # constant program has few of those; the share says on how many its ACC_param stands
-REPORTED = ("acc_cmd", "acc_param", "acc_param_shapes", "cd_mean", "cd_median", "invalid_ratio")
+# cd_* / invalid_ratio: DeepCAD's protocol; cadrille_*: the cadrille protocol (IoU, unit-cube CD, IR)
+REPORTED = ("acc_cmd", "acc_param", "acc_param_shapes", "cd_mean", "cd_median", "invalid_ratio",
+            "cadrille_iou_mean", "cadrille_cd_median", "cadrille_invalid_ratio")
+PROTOCOLS = ("deepcad", "cadrille")
 
 log = logging.getLogger("cadrecon.quickstart")
 
@@ -66,7 +69,7 @@ def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed
     from cadrecon.cad.deepcad_io import pad_vector
     from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 
-    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed)
+    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed, protocols=PROTOCOLS)
     try:
         for sample in split_samples(shards, "test"):
             metrics.update([program], torch.from_numpy(pad_vector(sample.cad))[None],
@@ -128,7 +131,7 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
     trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                          enable_model_summary=False, default_root_dir=str(out / "deepcad"))
     tested = trainer.test(cli.model, datamodule=datamodule, ckpt_path=checkpoint, verbose=False)[0]
-    retrieved, _ = score_retrieval(retrieval, datamodule.test_dataloader(), workers, seed)
+    retrieved, _ = score_retrieval(retrieval, datamodule.test_dataloader(), workers, seed, PROTOCOLS)
     return {"model": {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()},
             "baseline": score_constant_program(shards, program, workers, seed),
             "retrieval": retrieved}
@@ -183,7 +186,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     baseline = score_constant_program(shards, constant, workers, seed)
     retrieval = ViewRetrieval(split_samples(shards, "train", frames=None))
     # the same test views (GAD's choice) as the model's
-    retrieved_metrics, retrieved = score_retrieval(retrieval, cli.datamodule.test_dataloader(), workers, seed)
+    retrieved_metrics, retrieved = score_retrieval(retrieval, cli.datamodule.test_dataloader(), workers, seed,
+                                                 PROTOCOLS)
 
     _step(5, 5, f"writing {out / 'metrics.json'} and the report")
     result = {"model": {k: model_metrics.get(k) for k in REPORTED},

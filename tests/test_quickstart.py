@@ -22,6 +22,7 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
     assert set(written["model"]) == set(REPORTED) == set(written["baseline"]) == set(written["retrieval"])
     for scores in (written["model"], written["baseline"], written["retrieval"]):
         assert 0.0 <= scores["acc_cmd"] <= 1.0 and 0.0 <= scores["invalid_ratio"] <= 1.0
+        assert 0.0 <= scores["cadrille_invalid_ratio"] <= 1.0  # both protocols
     # the constant prediction and the retrieved ones are training programs: they always build
     assert written["baseline"]["invalid_ratio"] == 0.0 == written["retrieval"]["invalid_ratio"]
     manifest = json.loads((out / "shards" / "manifest.json").read_text())
@@ -36,7 +37,8 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
     synthetic_test = json.loads(next((out / "train").rglob("test_metrics.json")).read_text())
     assert synthetic_test["acc_cmd"] == written["model"]["acc_cmd"]  # not overwritten by the DeepCAD test
     report = (out / "report.md").read_text()
-    assert "Most common training program" in report and "Nearest training model" in report and "## Reconstructions" in report
+    assert "Most common training program" in report and "Nearest training model" in report
+    assert "## Reconstructions" in report and "cadrille IoU" in report
     assert (out / "report.html").stat().st_size > 0
 
     shards = sorted(p.stat().st_mtime_ns for p in (out / "shards").glob("*.tar"))

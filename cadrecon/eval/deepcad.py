@@ -5,7 +5,10 @@
 * with a GT point-cloud root in DeepCAD's layout (``pc_cad/<bucket>/<id>.ply``, bucket = the
   first 4 digits of the 8-digit id), the Chamfer distance (mean, 10%-trimmed mean, median) and
   the invalid ratio as ``evaluation/evaluate_ae_cd.py`` (:mod:`cadrecon.metrics.reconstruction`),
-  seeded. A missing GT cloud counts as an invalid shape, as in DeepCAD.
+  seeded. A missing GT cloud counts as an invalid shape, as in DeepCAD. Predictions are decoded
+  and built as DeepCAD's script does for any codes (:mod:`cadrecon.cad.deepcad_decoding`; how
+  that differs from the strict decoder: ``DEEPCAD_DECODING.md`` beside this file), or with
+  ``strict`` by the strict decoder.
 
 ``gt_vec`` is read as ``test.py`` writes it, cut before the GT's EOS; a ``gt_vec`` that holds an
 EOS row is compared up to that row.
@@ -16,7 +19,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -37,6 +40,25 @@ def gt_cloud_path(pc_root: PathLike, shape_id: str) -> Path:
     """DeepCAD's GT location: ``pc_root/<id[:4]>/<id[:8]>.ply`` (``evaluate_ae_cd.py``)."""
     data_id = shape_id[:8]
     return Path(pc_root) / data_id[:4] / f"{data_id}.ply"
+
+
+def read_result_folder(results: PathLike) -> Tuple[List[str], List[np.ndarray], List[np.ndarray]]:
+    """(ids, out_vecs, gt_vecs) of every ``<id>_vec.h5`` in ``results``; ResultFolderError for a
+    missing or empty folder, MalformedSource naming the file for one that cannot be read (no
+    ``out_vec``, not HDF5)."""
+    from cadrecon.cad.deepcad_io import RESULT_SUFFIX, iter_results
+
+    folder = Path(results)
+    if not folder.is_dir():
+        raise ResultFolderError(f"result folder {folder} does not exist")
+    ids, out_vecs, gt_vecs = [], [], []
+    for shape_id, out_vec, gt_vec in iter_results(folder):
+        ids.append(shape_id)
+        out_vecs.append(out_vec)
+        gt_vecs.append(gt_vec)
+    if not ids:
+        raise ResultFolderError(f"result folder {folder} holds no <id>{RESULT_SUFFIX} files")
+    return ids, out_vecs, gt_vecs
 
 
 def _finite_or_none(value: float) -> Optional[float]:
@@ -78,7 +100,7 @@ def _accuracy(out_vecs: List[np.ndarray], gt_vecs: List[np.ndarray]) -> Report:
 
 
 def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *, n_points: int, seed: int,
-                    workers: int, timeout_s: float, progress: bool) -> Report:
+                    workers: int, timeout_s: float, progress: bool, strict: bool) -> Report:
     import torch
     from tqdm import tqdm
 
@@ -98,7 +120,7 @@ def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *
                     file=sys.stderr, disable=not progress)
 
     scores = score_reconstructions(ids, out_vecs, clouds, n_points=n_points, seed=seed, workers=workers,
-                                   timeout_s=timeout_s, progress=bar)
+                                   timeout_s=timeout_s, progress=bar, strict=strict)
     chamfer, invalid = ChamferDistance(), InvalidRate()
     chamfer.update(torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64))
     invalid.update(torch.tensor([s.invalid for s in scores], dtype=torch.bool))
@@ -115,7 +137,8 @@ def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *
 
 
 def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_points: int = N_POINTS_EVAL,
-                     seed: int = 0, workers: int = 2, timeout_s: float = 60.0, progress: bool = True) -> Report:
+                     seed: int = 0, workers: int = 2, timeout_s: float = 60.0, progress: bool = True,
+                     strict: bool = False) -> Report:
     """The protocol on one result folder -> a JSON-ready dict.
 
     Keys: ``acc_cmd``, ``acc_param``, ``cd_mean``, ``cd_trimmed_mean``, ``cd_median``,
@@ -123,29 +146,20 @@ def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_p
     without ``gt_pc``; a value that is NaN by the protocol, such as ACC_param with a shape
     without any eligible row or the trimmed mean of fewer than 10 shapes, is null too), plus the
     tables ``per_command``, ``per_argument``, ``per_primitive``, ``n_acc_param_undefined`` and,
-    with ``gt_pc``, ``invalid_shapes`` (id -> reason) and ``chamfer`` (id -> distance or null).
+    with ``gt_pc``, ``invalid_shapes`` (id -> reason, starting with DeepCAD's outcome "create_CAD
+    failed" / "convert pc failed", or "missing GT point cloud", "timeout", "crashed") and
+    ``chamfer`` (id -> distance or null). ``decoding`` says which decoder built the predictions.
     """
-    from cadrecon.cad.deepcad_io import RESULT_SUFFIX, iter_results
-
     folder = Path(results)
-    if not folder.is_dir():
-        raise ResultFolderError(f"result folder {folder} does not exist")
-    ids, out_vecs, gt_vecs = [], [], []
-    for shape_id, out_vec, gt_vec in iter_results(folder):
-        ids.append(shape_id)
-        out_vecs.append(out_vec)
-        gt_vecs.append(gt_vec)
-    if not ids:
-        raise ResultFolderError(f"result folder {folder} holds no <id>{RESULT_SUFFIX} files")
-
+    ids, out_vecs, gt_vecs = read_result_folder(folder)
     report: Report = {"results": str(folder), "gt_pc": None if gt_pc is None else str(gt_pc), "n": len(ids),
-                      "n_points": n_points, "seed": seed,
+                      "n_points": n_points, "seed": seed, "decoding": "strict" if strict else "deepcad",
                       "cd_mean": None, "cd_trimmed_mean": None, "cd_median": None,
                       "invalid_ratio": None, "n_invalid": None}
     report.update(_accuracy(out_vecs, gt_vecs))
     if gt_pc is not None:
         report.update(_reconstruction(ids, out_vecs, Path(gt_pc), n_points=n_points, seed=seed, workers=workers,
-                                      timeout_s=timeout_s, progress=progress))
+                                      timeout_s=timeout_s, progress=progress, strict=strict))
     return report
 
 
@@ -155,7 +169,7 @@ def format_report(report: Report) -> str:
     def number(value: Optional[float], scale: float = 1.0, digits: int = 4) -> str:
         return "n/a" if value is None else f"{value * scale:.{digits}f}"
 
-    lines = [f"DeepCAD protocol on {report['results']} ({report['n']} shapes)",
+    lines = [f"DeepCAD protocol on {report['results']} ({report['n']} shapes, {report['decoding']} decoding)",
              f"  ACC_cmd   {number(report['acc_cmd'], 100, 2)} %",
              f"  ACC_param {number(report['acc_param'], 100, 2)} %"
              + (f"  ({report['n_acc_param_undefined']} shapes without an eligible row: NaN as DeepCAD)"

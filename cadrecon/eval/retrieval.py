@@ -14,7 +14,7 @@ For each test model, the training program whose views look most like the test vi
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterable, List, Mapping
+from typing import Any, Dict, Iterable, List, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -54,14 +54,14 @@ class ViewRetrieval:
         return int(best.mean(0).argmax())
 
 
-def score_retrieval(retrieval: ViewRetrieval, batches: Iterable[Mapping[str, Any]], workers: int, seed: int
-                    ) -> tuple[Dict[str, float], Dict[str, str]]:
+def score_retrieval(retrieval: ViewRetrieval, batches: Iterable[Mapping[str, Any]], workers: int, seed: int,
+                    protocols: Sequence[str] = ("deepcad",)) -> tuple[Dict[str, float], Dict[str, str]]:
     """Metrics of retrieval's predictions over evaluation ``batches`` (the loaders' uint8 batches,
     so the views are the ones the model is shown), by the same protocol as the model's; returns
     the flat metrics and, per test id, the id of the training model retrieved."""
     from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 
-    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed)
+    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed, protocols=protocols)
     retrieved: Dict[str, str] = {}
     try:
         for batch in batches:
