@@ -38,11 +38,10 @@ def _step(index: int, total: int, text: str) -> None:
 
 def split_samples(shards: Path, split: str, frames: Optional[List[int]] = ()) -> Iterator[Any]:
     """Every sample of ``split`` in shard order, decoding only ``frames`` (None: all of them)."""
-    from cadrecon.data.reading import SplitShards, decode_sample, iter_tar_samples
+    from cadrecon.data.reading import decode_sample, iter_split_samples
 
-    for path in SplitShards.from_manifest(shards, split).paths:
-        for raw in iter_tar_samples(path):
-            yield decode_sample(raw, frames=None if frames is None else list(frames))
+    for raw in iter_split_samples(shards, split):
+        yield decode_sample(raw, frames=None if frames is None else list(frames))
 
 
 def most_common_program(shards: Path) -> np.ndarray:

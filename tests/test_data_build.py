@@ -277,10 +277,10 @@ def test_sigkill_midway_then_rerun_equals_a_clean_build(egl_build: Path, tmp_pat
     assert manifest["models"] == {"in": 24, "written": 21, "rejected": 1, "failed": 2}
     assert len(interrupted) < len(manifest["shards"])
     assert manifest["run"]["shards_kept"] >= len(interrupted) - 1  # at most one was caught mid-commit
-    from cadrecon.data.reading import iter_tar_samples
+    from cadrecon.data.reading import iter_shard_samples
 
     for name, entry in manifest["shards"].items():  # every shard complete and readable
-        assert len(list(iter_tar_samples(out / f"{name}.tar", entry["samples"]))) == entry["samples"]
+        assert len(list(iter_shard_samples(str(out / f"{name}.tar"), entry["samples"]))) == entry["samples"]
     assert not list(out.glob("*.tmp"))
     # Same samples as the clean build (another shard size does not change a sample's content).
     assert read_samples(out) == read_samples(egl_build)

@@ -203,28 +203,34 @@ def write_tar(path: Path, members: list[tuple[str, bytes]], tar_format: int) -> 
 
 @pytest.mark.parametrize("tar_format", [tarfile.USTAR_FORMAT, tarfile.GNU_FORMAT, tarfile.PAX_FORMAT])
 def test_tar_reading_handles_ustar_gnu_and_pax_archives(tmp_path: Path, tar_format: int) -> None:
-    from cadrecon.data.reading import iter_tar_samples
+    from cadrecon.data.reading import iter_shard_samples
 
     long_key = "k" * (90 if tar_format == tarfile.USTAR_FORMAT else 150)  # PAX/GNU long-name records
     members = [("a.cad.npy", b"1"), ("a.meta.json", b"{}"), (f"{long_key}.cad.npy", b"x" * 1000),
                ("b.000.png", bytes(513))]
     write_tar(tmp_path / "s.tar", members, tar_format)
-    samples = list(iter_tar_samples(tmp_path / "s.tar", expected=3))
+    samples = list(iter_shard_samples(str(tmp_path / "s.tar"), expected=3))
     assert [s["__key__"] for s in samples] == ["a", long_key, "b"]
     assert samples[0]["meta.json"] == b"{}" and samples[1]["cad.npy"] == b"x" * 1000
     assert samples[2]["000.png"] == bytes(513)
 
 
 def test_damaged_tar_header_is_named(tmp_path: Path) -> None:
-    from cadrecon.data.reading import iter_tar_samples
+    from cadrecon.data.reading import iter_shard_samples
 
     shard = tmp_path / "train-000000.tar"
     write_tar(shard, [("a.cad.npy", b"1" * 600), ("b.cad.npy", b"2")], tarfile.USTAR_FORMAT)
     data = bytearray(shard.read_bytes())
     data[1536 + 3] ^= 0xFF  # the second member's name (its header follows 512 + 1024 bytes): checksum mismatch
     shard.write_bytes(bytes(data))
-    with pytest.raises(ShardError, match=r"corrupt shard .*train-000000.tar: bad checksum"):
-        list(iter_tar_samples(shard))
+    # tarfile ends a stream at a bad header after the first: the manifest's count names the shard
+    with pytest.raises(ShardError, match=r"altered shard .*train-000000.tar: 1 samples, the manifest says 2"):
+        list(iter_shard_samples(str(shard), expected=2))
+    first = data[:512]
+    first[0] ^= 0xFF  # a bad first header: tarfile's own error
+    shard.write_bytes(bytes(first) + bytes(data[512:]))
+    with pytest.raises(ShardError, match=r"unreadable shard .*train-000000.tar"):
+        list(iter_shard_samples(str(shard), expected=2))
 
 
 # ----------------------------------------------------------------------- damaged shards
@@ -256,7 +262,10 @@ def test_shard_cut_at_a_sample_boundary_is_caught_by_its_count(shards: Path, tmp
         for member, data in members:
             if member.name.startswith(first_key + "."):
                 tar.addfile(member, io.BytesIO(data))
+    # the count catches it where no checksum is checked (remote shards, verify_checksums off)
     with pytest.raises(ShardError, match=r"test-000000.tar: 1 samples, the manifest says 2"):
+        list(datamodule(root, verify_checksums=False).test_dataloader())
+    with pytest.raises(ShardError, match=r"test-000000.tar does not match its SHA-256"):
         list(datamodule(root).test_dataloader())
 
 
@@ -269,9 +278,10 @@ def test_damaged_png_names_shard_and_sample(shards: Path, tmp_path: Path) -> Non
         stream.seek(member.offset_data + 8)
         stream.write(b"\x00" * (member.size - 8))
     key = member.name.split(".")[0]
-    with pytest.raises(ShardError, match=rf"test-000000.tar:{key} cannot be decoded"):
-        list(datamodule(root).test_dataloader())  # evaluation decodes every frame of every sample
-    lenient = datamodule(root, lenient=True)
+    with pytest.raises(ShardError, match=rf"test-000000.tar:{key} cannot be decoded: member 003.png"):
+        # evaluation decodes every frame of every sample (the checksum would stop it before)
+        list(datamodule(root, verify_checksums=False).test_dataloader())
+    lenient = datamodule(root, lenient=True, verify_checksums=False)
     ids = [i for b in lenient.test_dataloader() for i in b["id"]]
     assert len(ids) == WRITTEN["test"] - 1 and key not in {i.replace("/", "_") for i in ids}
     assert lenient.skipped_shards()["test"] == [str(victim)]

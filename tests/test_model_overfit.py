@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from cadrecon.data.batch import collate_items, sample_to_item
-from cadrecon.data.reading import SplitShards, decode_sample, iter_tar_samples
+from cadrecon.data.reading import decode_sample, iter_split_samples
 from cadrecon.metrics.suite import ProgramMetrics
 from cadrecon.models.module import CadReconModule
 
@@ -30,7 +30,7 @@ def _tiny_model() -> CadReconModule:
 def test_tiny_model_overfits_a_few_programs(tiny_shards):
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    raws = [raw for path in SplitShards.from_manifest(tiny_shards, "train").paths for raw in iter_tar_samples(path)]
+    raws = list(iter_split_samples(tiny_shards, "train"))
     frames = [0, 2, 4, 6]
     items = [sample_to_item(decode_sample(raw, frames), frames, 56) for raw in raws[:N_PROGRAMS]]
     batch = collate_items(items)

@@ -16,6 +16,9 @@ real ones (training batches draw one view count per batch, so they are never pad
     cad         int64   (B, MAX_TOTAL_LEN, 17) padded with EOS rows
     cad_length  int64   (B,)     rows up to and including the first EOS
     points      float32 (B, 8096, 3) GT surface samples (the evaluation reference)
+    depths      float32 (B, S, H, W) optional: depth along the camera's z axis in the model's
+                units, 0 = background (and padded views); only when every sample of the batch
+                comes from shards with depth maps (``000.depth.png`` ..., DESIGN.md §3)
     id          list[str]
 
 The GT cameras are always in the batch, also when ``has_camera`` is False, so that the camera
@@ -59,12 +62,15 @@ class ModelSample:
     points: np.ndarray  # (8096, 3)
     meta: Dict[str, Any]
     frames: Optional[List[int]] = None
+    depths: Optional[np.ndarray] = None  # (len(frames), H, W) float32, 0 = background; None without depth maps
 
     def __post_init__(self) -> None:
         if self.frames is None:
             self.frames = list(range(len(self.images)))
         if len(self.frames) != len(self.images):
             raise ValueError(f"sample {self.id}: {len(self.images)} images for frames {self.frames}")
+        if self.depths is not None and self.depths.shape != self.images.shape[:3]:
+            raise ValueError(f"sample {self.id}: depth maps {self.depths.shape} for images {self.images.shape}")
 
     @property
     def num_frames(self) -> int:
@@ -96,6 +102,17 @@ def resize_views(images: np.ndarray, intrinsics: np.ndarray, size: int | Sequenc
     return x, K
 
 
+def resize_depths(depths: np.ndarray, size: int | Sequence[int]) -> torch.Tensor:
+    """(V, H, W) float32 depth -> (V, h, w) by nearest neighbour on pixel centres (the same
+    centres as :func:`resize_views`), so no value is blended across the object's silhouette
+    with the background's 0."""
+    h, w = (size, size) if isinstance(size, int) else tuple(size)
+    x = torch.from_numpy(np.ascontiguousarray(depths, dtype=np.float32))
+    if x.shape[1:] != (h, w):
+        x = F.interpolate(x[:, None], size=(h, w), mode="nearest-exact")[:, 0]
+    return x
+
+
 def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | Sequence[int],
                    use_cameras: bool = True) -> Dict[str, Any]:
     """Keep ``views`` (trajectory frame indices, in the order given; each must be decoded) and
@@ -108,7 +125,7 @@ def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | 
     rows = [position[v] for v in views]
     decoded = sample.images if rows == list(range(len(sample.frames))) else sample.images[rows]  # no copy if all
     images, K = resize_views(decoded, sample.intrinsics[views], image_size)
-    return {
+    item = {
         "id": sample.id,
         "images": images,
         "intrinsics": K,
@@ -119,6 +136,9 @@ def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | 
         "cad_length": torch.tensor(len(sample.cad), dtype=torch.int64),
         "points": torch.from_numpy(np.asarray(sample.points, dtype=np.float32)),
     }
+    if sample.depths is not None:
+        item["depths"] = resize_depths(sample.depths[rows], image_size)  # (V, h, w)
+    return item
 
 
 def _batch_tensor(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
@@ -165,6 +185,8 @@ def collate_items(items: List[Dict[str, Any]], float_images: bool = True) -> Dic
     batch["view_mask"] = batch["view_index"] >= 0
     for key in ("cad", "cad_length", "points"):
         batch[key] = stacked(key)
+    if all("depths" in item for item in items):
+        batch["depths"] = padded("depths", 0.0)  # (B, S, H, W), padded views are background
     return images_to_float(batch) if float_images else batch
 
 

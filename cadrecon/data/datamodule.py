@@ -8,7 +8,6 @@ How the shards are divided between ranks and workers, and why, is in :mod:`cadre
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import lightning.pytorch as pl
@@ -18,15 +17,13 @@ from torch.utils.data import DataLoader, IterableDataset
 
 from cadrecon.data.batch import collate_items, images_to_float, sample_to_item
 from cadrecon.data.reading import (
+    RemoteOptions,
     ShardError,
-    SkippedShards,
+    ShardReader,
     SplitShards,
     current_reader_slot,
-    decode_sample,
     distributed_rank_world,
     frame_count,
-    iter_eval_samples,
-    iter_train_samples,
 )
 
 
@@ -44,16 +41,19 @@ class TrainStream(IterableDataset):
     same number of workers as the interrupted run.
     """
 
-    def __init__(self, shards: SplitShards, batches_per_rank: int, batch_size: int,
+    def __init__(self, reader: ShardReader, batches_per_rank: int, batch_size: int,
                  views: Tuple[int, int], image_size: int, use_cameras: bool,
-                 shuffle_buffer: int, seed: int, lenient: bool, rank: int = 0, world: int = 1) -> None:
-        self.shards, self.batches_per_rank, self.batch_size = shards, batches_per_rank, batch_size
+                 shuffle_buffer: int, seed: int, rank: int = 0, world: int = 1) -> None:
+        self.reader, self.batches_per_rank, self.batch_size = reader, batches_per_rank, batch_size
         self.views, self.image_size, self.use_cameras = views, image_size, use_cameras
-        self.shuffle_buffer, self.seed, self.lenient = shuffle_buffer, seed, lenient
+        self.shuffle_buffer, self.seed = shuffle_buffer, seed
         self.epoch = 0  # set by EpochLoader before each pass
         self.skip_batches = 0
-        self.skipped = SkippedShards(shards.paths)
         self.rank, self.world = rank, world  # known in the rank's process, see current_reader_slot
+
+    @property
+    def skipped(self):
+        return self.reader.skipped
 
     def __len__(self) -> int:
         return self.batches_per_rank
@@ -71,7 +71,7 @@ class TrainStream(IterableDataset):
     def _batches(self, epoch: int, skip_batches: int) -> Iterator[Dict[str, Any]]:
         slot = current_reader_slot(self.rank, self.world)
         rng = np.random.default_rng([self.seed, epoch, slot.index, 1])
-        stream = iter_train_samples(self.shards, slot, self.seed, epoch, self.lenient, self.skipped)
+        stream = self.reader.train_samples(slot, self.seed, epoch)
         buffer: List[Dict[str, Any]] = []
         lo, hi = self.views
         for batch_number in self._my_batches():
@@ -87,13 +87,9 @@ class TrainStream(IterableDataset):
                 if replay:
                     items.append(None)
                     continue
-                try:
-                    sample = decode_sample(raw, frames)
-                except ShardError:
-                    if not self.lenient:
-                        raise
-                    self.skipped.mark(raw["__shard__"])
-                    continue  # the next sample of the buffer takes its place
+                sample = self.reader.decode(raw, frames)
+                if sample is None:  # lenient mode, a damaged sample: the next of the buffer takes its place
+                    continue
                 items.append(sample_to_item(sample, frames, self.image_size, self.use_cameras))
             if not replay:
                 yield collate_items(items, float_images=False)
@@ -141,14 +137,17 @@ class EpochLoader(DataLoader):
 class EvalStream(IterableDataset):
     """Every sample of a split exactly once across ranks/workers, views chosen by a policy."""
 
-    def __init__(self, shards: SplitShards, batch_size: int, n_views: int, image_size: int,
+    def __init__(self, reader: ShardReader, batch_size: int, n_views: int, image_size: int,
                  use_cameras: bool, selection: str, selection_kwargs: Dict[str, Any],
-                 lenient: bool, rank: int = 0, world: int = 1) -> None:
-        self.shards, self.batch_size, self.n_views = shards, batch_size, n_views
-        self.image_size, self.use_cameras, self.lenient = image_size, use_cameras, lenient
+                 rank: int = 0, world: int = 1) -> None:
+        self.reader, self.batch_size, self.n_views = reader, batch_size, n_views
+        self.image_size, self.use_cameras = image_size, use_cameras
         self.selection, self.selection_kwargs = selection, selection_kwargs
-        self.skipped = SkippedShards(shards.paths)
         self.rank, self.world = rank, world  # known in the rank's process, see current_reader_slot
+
+    @property
+    def skipped(self):
+        return self.reader.skipped
 
     def __iter__(self) -> Iterator[Dict[str, Any]]:
         from cadrecon.selection import build_policy, ViewCandidates
@@ -156,16 +155,15 @@ class EvalStream(IterableDataset):
         policy = build_policy({"name": self.selection, **self.selection_kwargs})
         items = []
         slot = current_reader_slot(self.rank, self.world)
-        for raw in iter_eval_samples(self.shards, slot, self.lenient, self.skipped):
-            try:
-                sample = decode_sample(raw)
-            except ShardError:
-                if not self.lenient:
-                    raise
-                self.skipped.mark(raw["__shard__"])
+        for raw in self.reader.eval_samples(slot):
+            sample = self.reader.decode(raw, depth=False)  # every frame, for the policy
+            if sample is None:
                 continue
             candidates = ViewCandidates(sample.images, sample.intrinsics, sample.extrinsics, key=sample.id)
             frames = policy.select(candidates, self.n_views)
+            sample = self.reader.keep_frames(raw, sample, frames)  # with the chosen views' depth maps
+            if sample is None:
+                continue
             items.append(sample_to_item(sample, frames, self.image_size, self.use_cameras))
             if len(items) == self.batch_size:
                 yield collate_items(items, float_images=False)
@@ -178,7 +176,9 @@ class ShardDataModule(pl.LightningDataModule):
     """Posed multi-view CAD samples streamed from the shards of ``cadrecon data build``.
 
     Args:
-        root: folder written by ``cadrecon data build`` (shards + manifest.json).
+        root: where the shards of ``cadrecon data build`` are, with their manifest.json: a
+            folder, a ``file:``, ``http(s)://`` or ``pipe:`` base to which ``NAME.tar`` is
+            appended, or a brace pattern of shard URLs (see :func:`cadrecon.data.reading.shard_location`).
         batch_size: models per batch on each device.
         num_workers: loader worker processes per device.
         image_size: side of the square images given to the backbone (a multiple of 14).
@@ -190,18 +190,26 @@ class ShardDataModule(pl.LightningDataModule):
         shuffle_buffer: training samples held for shuffling, per reader.
         seed: base seed of view draws and shard order.
         lenient: skip (and count, see :meth:`skipped_shards`) damaged shards instead of failing.
+        verify_checksums: check each local shard's SHA-256 against the manifest the first
+            time it is opened (off: skip that read of the whole file).
+        remote_timeout: seconds after which an HTTP connection, or a transfer that moves nothing,
+            is an error naming the URL.
+        remote_retries: retries of a failed HTTP request (timeouts, 5xx) before any byte arrived.
     """
 
     def __init__(self, root: str = "data/shards", batch_size: int = 4, num_workers: int = 0,
                  image_size: int = 224, train_views: Tuple[int, int] = (2, 8),
                  eval_views: int = 8, selection: str = "gad",
                  selection_kwargs: Optional[Dict[str, Any]] = None, use_cameras: bool = True,
-                 shuffle_buffer: int = 64, seed: int = 0, lenient: bool = False) -> None:
+                 shuffle_buffer: int = 64, seed: int = 0, lenient: bool = False,
+                 verify_checksums: bool = True, remote_timeout: float = 30.0, remote_retries: int = 2) -> None:
         super().__init__()
         if image_size % 14:
             raise ValueError(f"image_size must be a multiple of 14 (the patch size), got {image_size}")
         if len(train_views) != 2 or not 1 <= train_views[0] <= train_views[1]:
             raise ValueError(f"train_views must be (min, max) with 1 <= min <= max, got {train_views}")
+        if remote_timeout <= 0 or remote_retries < 0:
+            raise ValueError(f"need remote_timeout > 0 and remote_retries >= 0; got {remote_timeout}, {remote_retries}")
         if eval_views < 1 or batch_size < 1 or num_workers < 0:
             raise ValueError(f"need eval_views >= 1, batch_size >= 1, num_workers >= 0; got "
                              f"{eval_views}, {batch_size}, {num_workers}")
@@ -209,7 +217,8 @@ class ShardDataModule(pl.LightningDataModule):
 
         SELECTION.get(selection)  # an unknown policy fails now, not at the first validation
         self.save_hyperparameters()
-        self.root = Path(root)
+        self.root = str(root)
+        self.remote = RemoteOptions(float(remote_timeout), int(remote_retries))
         self.selection_kwargs = dict(selection_kwargs or {})
         self._resume_position: Dict[str, int] = {}
         self._streams: Dict[str, TrainStream | EvalStream] = {}
@@ -219,16 +228,21 @@ class ShardDataModule(pl.LightningDataModule):
         trainer = getattr(self, "trainer", None)
         return (trainer.global_rank, trainer.world_size) if trainer is not None else distributed_rank_world()
 
+    def shard_reader(self, split: str) -> ShardReader:
+        """The reader of ``split``'s shards, as the manifest lists them."""
+        shards = SplitShards.from_manifest(self.root, split, self.remote)
+        return ShardReader(shards, self.hparams.lenient, self.hparams.verify_checksums, self.remote)
+
     def train_stream(self, epoch: int = 0, skip_batches: int = 0) -> TrainStream:
         """The training stream of this rank (``batches_per_rank`` equal on every rank)."""
         hp = self.hparams
-        shards = SplitShards.from_manifest(self.root, "train")
-        if shards.total == 0:
+        reader = self.shard_reader("train")
+        if reader.shards.total == 0:
             raise ShardError(f"{self.root} has no training samples")
         rank, world = self._rank_world()
-        batches = max(1, math.ceil(shards.total / (hp.batch_size * world)))
-        stream = TrainStream(shards, batches, hp.batch_size, tuple(hp.train_views), hp.image_size,
-                             hp.use_cameras, hp.shuffle_buffer, hp.seed, hp.lenient, rank, world)
+        batches = max(1, math.ceil(reader.shards.total / (hp.batch_size * world)))
+        stream = TrainStream(reader, batches, hp.batch_size, tuple(hp.train_views), hp.image_size,
+                             hp.use_cameras, hp.shuffle_buffer, hp.seed, rank, world)
         stream.epoch, stream.skip_batches = epoch, skip_batches
         self._streams["train"] = stream
         return stream
@@ -236,9 +250,8 @@ class ShardDataModule(pl.LightningDataModule):
     def eval_stream(self, split: str) -> EvalStream:
         """Every sample of ``split`` ("validation" or "test") once across all ranks and workers."""
         hp = self.hparams
-        stream = EvalStream(SplitShards.from_manifest(self.root, split), hp.batch_size, hp.eval_views,
-                            hp.image_size, hp.use_cameras, hp.selection, self.selection_kwargs, hp.lenient,
-                            *self._rank_world())
+        stream = EvalStream(self.shard_reader(split), hp.batch_size, hp.eval_views, hp.image_size,
+                            hp.use_cameras, hp.selection, self.selection_kwargs, *self._rank_world())
         self._streams[split] = stream
         return stream
 

@@ -1,50 +1,69 @@
-"""Reading shards (DESIGN.md §3): tar members -> ``ModelSample``, divided over ranks and workers.
+"""Reading shards (DESIGN.md §3) through webdataset: URLs -> checked samples -> ``ModelSample``.
 
-Shards are plain WebDataset tars (``webdataset.WebDataset`` reads them as they are). They are
-read here by a small ustar reader (``tarfile`` for archives it does not handle), with two things
-kept exact that a generic pipeline does not:
+Where the shards are (``data.root``, see :func:`shard_location`): a local folder, a ``file:``
+URL, an ``http(s)://`` URL or a ``pipe:`` command, each either a base (``NAME.tar`` and
+``manifest.json`` are appended to it) or a brace pattern naming shards
+(``https://host/shards/train-{000000..000099}.tar``, the manifest beside them). Each shard is
+opened like webdataset's ``gopen`` opens it, except that HTTP goes through ``curl`` with bounded
+timeouts (a stalled or dead server is an error naming the URL, never a hang), and read by
+webdataset's tar stages (``tar_file_expander`` -> ``group_by_keys``); members are decoded by a
+webdataset ``Decoder`` whose PNG handler is the project's fast path.
 
-* **Integrity.** ``manifest.json`` records every shard's sample count. A tar cut at a member
-  boundary reads without any tar error, so each shard is checked against its count; a sample
-  missing a member, a damaged PNG or array, and a tar error all raise :class:`ShardError`
-  naming the shard (and the sample). In lenient mode the damaged part is skipped instead, the
-  samples read before it are kept, and the shard is recorded in a :class:`SkippedShards` shared
-  by all loader workers of the process.
+Kept exact, on top of the library:
+
+* **Integrity.** ``manifest.json`` records every shard's sample count and SHA-256. A tar cut at a
+  member boundary reads without any tar error, so each shard is checked against its count; a
+  local shard's SHA-256 is checked the first time a process (and its loader workers) opens it
+  (``verify_checksums``). Every array of a sample is checked (dtype, shape, finite, command and
+  argument codes in range), a member appearing twice in a sample is an error, and any failure
+  raises :class:`ShardError` naming the shard (and the sample). In lenient mode the damaged part
+  is skipped instead (a bad sample, or the rest of a bad shard) and the shard is recorded in a
+  :class:`ShardFlags` shared by all loader workers of the process.
 * **Division between DDP ranks x loader workers ("readers").** Evaluation must see every
   sample exactly once whatever the shard sizes: every reader scans all shards of the split and
   keeps the samples whose running index falls in its slot (``index % readers == reader``).
-  Scanning a tar costs a tenth of decoding a sample, and only the kept samples are decoded.
+  Scanning a tar costs a fraction of decoding a sample, and only the kept samples are decoded.
   Training must give every rank the same number of batches (an uneven rank blocks DDP's
   all-reduce forever) and distinct data: each epoch all readers permute the shards the same
-  way (seeded by the epoch) and deal them round-robin, so readers own
-  disjoint shards and a reader's shards change from epoch to epoch; with fewer shards than
-  readers, samples are dealt instead. Each reader cycles through its part endlessly and the
-  stream cuts a fixed number of batches per epoch (:class:`cadrecon.data.datamodule.TrainStream`).
+  way (seeded by the epoch) and deal them round-robin, so readers own disjoint shards and a
+  reader's shards change from epoch to epoch; with fewer shards than readers, samples are
+  dealt instead. Each reader cycles through its part endlessly and the stream cuts a fixed
+  number of batches per epoch (:class:`cadrecon.data.datamodule.TrainStream`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
-import itertools
 import json
 import logging
 import multiprocessing
 import os
+import re
 import struct
-import tarfile
+import subprocess
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Sequence
+from urllib.parse import urlparse
+from urllib.request import url2pathname
 
 import numpy as np
+from webdataset import autodecode, tariterators
+from webdataset.gopen import Pipe, gopen, set_options
 
+from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, MAX_TOTAL_LEN, N_COMMANDS, PAD_VAL, ROW_WIDTH
 from cadrecon.data.batch import ModelSample
+from cadrecon.data.build import file_sha256
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
 ARRAY_MEMBERS = ("cad.npy", "intrinsics.npy", "extrinsics.npy", "points.npy")
+DEPTH_SUFFIX = ".depth.png"
+# Shard names are pasted into URLs and ``pipe:`` shell commands: nothing but these characters.
+SHARD_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 
 
 class ShardError(RuntimeError):
@@ -82,70 +101,250 @@ def current_reader_slot(rank: int = 0, world: int = 1) -> ReaderSlot:
     return ReaderSlot(index=rank * workers + worker, count=world * workers)
 
 
-# ------------------------------------------------------------------------------ manifest
-def read_manifest(root: str | Path) -> Dict[str, Any]:
-    """The ``manifest.json`` of a shard folder written by ``cadrecon data build`` (or merge)."""
-    root = Path(root)
-    path = root / MANIFEST
-    if not path.is_file():
-        if not root.is_dir():
-            raise FileNotFoundError(f"shard folder not found: {root}")
-        raise FileNotFoundError(f"{path} missing: is {root} a shard folder built by `cadrecon data build` "
-                                "(a parted build needs `cadrecon data merge` first)?")
+# ------------------------------------------------------------------------------ opening
+@dataclass(frozen=True)
+class RemoteOptions:
+    """How remote shards are fetched: curl gives up on a connection after ``timeout_s`` and on
+    a transfer that moves no byte for ``timeout_s``; ``retries`` retries transient failures
+    (timeouts, HTTP 5xx) before any byte arrived."""
+
+    timeout_s: float = 30.0
+    retries: int = 2
+
+
+# curl's exit codes a user meets, in words
+CURL_FAILURES = {6: "host not found", 7: "connection refused", 18: "transfer cut short", 22: "HTTP error",
+                 28: "timed out", 52: "empty reply from the server", 56: "connection lost"}
+
+
+def open_url(url: str, remote: RemoteOptions = RemoteOptions()) -> Any:
+    """A readable binary stream of ``url``: a local path or ``file:`` URL, ``pipe:`` command,
+    ``http(s)://`` (curl with bounded timeouts) or any other scheme webdataset's gopen knows."""
+    if re.match(r"(?i)https?://", url):
+        command = ["curl", "--fail", "--silent", "--show-error", "--location",
+                   "--connect-timeout", f"{remote.timeout_s:g}", "--speed-limit", "1",
+                   "--speed-time", f"{max(1, round(remote.timeout_s))}", "--retry", str(remote.retries),
+                   "--retry-delay", "1", "--", url]
+        # 141/23: curl stopped by a reader that closed the stream early (a finished epoch)
+        return Pipe(command, mode="rb", bufsize=1 << 16, timeout=remote.timeout_s,
+                              ignore_status=[141, 23], stderr=subprocess.PIPE)
+    stream = gopen(url, "rb")
+    set_options(stream, timeout=remote.timeout_s)
+    return stream
+
+
+def _close(stream: Any) -> None:
+    """Close ``stream``; a command still running after its timeout is killed."""
+    if isinstance(stream, Pipe):
+        try:
+            stream.stream.close()
+            stream.proc.wait(stream.timeout)
+        except subprocess.TimeoutExpired:
+            stream.proc.kill()
+            stream.proc.wait()
+    else:
+        stream.close()
+
+
+def _stream_failure(stream: Any) -> Optional[str]:
+    """Why a pipe's command failed (its exit status and curl's own message), None if it did not."""
+    if not isinstance(stream, Pipe):
+        return None
     try:
-        manifest = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise ShardError(f"cannot read {path}: {error}") from error
-    if not isinstance(manifest, dict) or "counts" not in manifest or "shards" not in manifest:
-        raise ShardError(f"{path} is not a shard manifest (no 'counts'/'shards')")
+        status = stream.proc.wait(stream.timeout)
+    except subprocess.TimeoutExpired:
+        stream.proc.kill()
+        return f"the command did not end within {stream.timeout:g} s"
+    if status in stream.ignore_status:
+        return None
+    said = ""
+    if stream.proc.stderr is not None:
+        said = stream.proc.stderr.read().decode(errors="replace").strip().splitlines()
+        said = f": {said[-1]}" if said else ""
+    is_curl = isinstance(stream.args[0][0], list) and stream.args[0][0][0] == "curl"
+    what = f"curl exit {status} ({CURL_FAILURES[status]})" if is_curl and status in CURL_FAILURES \
+        else f"the command exited with status {status}"
+    return what + said
+
+
+def read_url(url: str, remote: RemoteOptions = RemoteOptions()) -> bytes:
+    """The whole content of ``url``; raises ShardError naming it."""
+    try:
+        stream = open_url(url, remote)
+    except OSError as error:
+        raise ShardError(f"cannot open {url}: {error}") from error
+    try:
+        data = stream.read()
+    except OSError as error:
+        data, failure = b"", f"{error}"
+    else:
+        failure = None
+    failure = _stream_failure(stream) or failure
+    _close(stream)
+    if failure:
+        raise ShardError(f"cannot read {url}: {failure}")
+    return data
+
+
+# ------------------------------------------------------------------------------ location
+@dataclass(frozen=True)
+class ShardLocation:
+    """Where the shards of one dataset are: shard ``NAME`` is ``prefix + NAME + ".tar" + suffix``,
+    the manifest is ``prefix + "manifest.json" + suffix``.
+
+    ``selected``: the shard names a brace pattern lists (None: every shard of the manifest).
+    ``local_dir``: the folder of local shards (None for remote ones).
+    """
+
+    root: str
+    prefix: str
+    suffix: str = ""
+    selected: Optional[frozenset] = None
+    local_dir: Optional[Path] = None
+
+    def url(self, name: str) -> str:
+        return f"{self.prefix}{name}.tar{self.suffix}"
+
+    @property
+    def manifest_url(self) -> str:
+        return f"{self.prefix}{MANIFEST}{self.suffix}"
+
+
+def _local_path(text: str) -> Optional[Path]:
+    """The local path of a plain path or ``file:`` URL; None for a remote URL or command."""
+    if text.startswith("file:"):
+        return Path(url2pathname(urlparse(text).path))
+    if text.startswith("pipe:") or re.match(r"[A-Za-z][A-Za-z0-9+.-]*://", text):
+        return None
+    return Path(text)
+
+
+def shard_location(root: str | Path) -> ShardLocation:
+    """Parse ``data.root``: a folder/base URL, or a brace pattern of shard URLs.
+
+    In a pattern (``.../train-{000000..000009}.tar``, or ``pipe:aws s3 cp s3://b/{a,b}.tar -``)
+    every expansion names its shard by the last ``NAME.tar`` in it; the manifest is found by
+    putting ``manifest.json`` in that place.
+    """
+    import braceexpand
+
+    root = str(root)
+    if ".tar" not in root:
+        base = root.rstrip("/") if root.rstrip("/") else root
+        local = _local_path(base)
+        return ShardLocation(root, prefix=base + "/" if local is None else f"{local}/",
+                             local_dir=local)
+    names, places = set(), set()
+    for url in braceexpand.braceexpand(root):
+        found = list(re.finditer(r"([A-Za-z0-9_.-]+)\.tar", url))
+        if not found:
+            raise ShardError(f"{url} (from the pattern {root}) names no NAME.tar shard")
+        match = found[-1]
+        name = match.group(1)
+        if not SHARD_NAME.fullmatch(name):
+            raise ShardError(f"{url}: {name!r} is not a shard name")
+        names.add(name)
+        places.add((url[:match.start()], url[match.end():]))
+    if len(places) != 1:
+        raise ShardError(f"the shards of {root} are not in one place (the manifest must lie beside them)")
+    prefix, suffix = places.pop()
+    local = _local_path(prefix + MANIFEST + suffix)
+    return ShardLocation(root, prefix, suffix, frozenset(names), local.parent if local is not None else None)
+
+
+# ------------------------------------------------------------------------------ manifest
+def read_manifest(root: str | Path | ShardLocation, remote: RemoteOptions = RemoteOptions()) -> Dict[str, Any]:
+    """The ``manifest.json`` written by ``cadrecon data build`` (or merge), checked for shape."""
+    location = root if isinstance(root, ShardLocation) else shard_location(root)
+    where = location.manifest_url
+    if location.local_dir is not None:
+        path = location.local_dir / MANIFEST
+        if not path.is_file():
+            if not location.local_dir.is_dir():
+                raise FileNotFoundError(f"shard folder not found: {location.local_dir}")
+            raise FileNotFoundError(f"{path} missing: is {location.local_dir} a shard folder built by "
+                                    "`cadrecon data build` (a parted build needs `cadrecon data merge` first)?")
+        try:
+            data = path.read_bytes()
+        except OSError as error:
+            raise ShardError(f"cannot read {path}: {error}") from error
+        where = str(path)
+    else:
+        data = read_url(where, remote)
+    try:
+        manifest = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ShardError(f"cannot read {where}: {error}") from error
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), dict) \
+            or not isinstance(manifest.get("counts"), dict):
+        raise ShardError(f"{where} is not a shard manifest (no 'counts'/'shards')")
+    for name, entry in manifest["shards"].items():
+        if not SHARD_NAME.fullmatch(name):
+            raise ShardError(f"{where}: {name!r} is not a shard name (letters, digits, '_', '-', '.')")
+        if not (isinstance(entry, dict) and isinstance(entry.get("split"), str)
+                and isinstance(entry.get("samples"), int) and entry["samples"] >= 0
+                and isinstance(entry.get("sha256", ""), str)):
+            raise ShardError(f"{where}: shard {name!r} has no valid 'split', 'samples' (and 'sha256')")
     return manifest
 
 
 @dataclass(frozen=True)
 class SplitShards:
-    """The shards of one split with the sample count the manifest records for each."""
+    """The shards of one split: URL, the sample count the manifest records, its SHA-256, and
+    the local file to verify it against (None for remote shards)."""
 
     split: str
-    paths: tuple[Path, ...]
+    urls: tuple[str, ...]
     expected: tuple[int, ...]
+    sha256: tuple[Optional[str], ...] = ()
+    local_paths: tuple[Optional[Path], ...] = ()
 
     @property
     def total(self) -> int:
         return sum(self.expected)
 
     @classmethod
-    def from_manifest(cls, root: str | Path, split: str) -> "SplitShards":
-        """The split's non-empty shards, in index order; a listed shard that is not on disk is
-        an error (a half-copied dataset should not train silently on less)."""
-        root = Path(root)
-        manifest = read_manifest(root)
-        entries = sorted((name, entry) for name, entry in manifest["shards"].items() if entry["split"] == split)
-        paths, expected = [], []
+    def from_manifest(cls, root: str | Path, split: str, remote: RemoteOptions = RemoteOptions()) -> "SplitShards":
+        """The split's non-empty shards, in name order; a listed local shard that is not on disk
+        (or a pattern's shard the manifest does not list) is an error: a half-copied dataset
+        should not train silently on less."""
+        location = shard_location(root)
+        manifest = read_manifest(location, remote)
+        if location.selected is not None:
+            unlisted = sorted(location.selected - set(manifest["shards"]))
+            if unlisted:
+                raise ShardError(f"{location.manifest_url} does not list the shards {unlisted} of {root}")
+        entries = sorted((name, entry) for name, entry in manifest["shards"].items()
+                         if entry["split"] == split and (location.selected is None or name in location.selected))
+        urls, expected, sha256, local = [], [], [], []
         for name, entry in entries:
-            path = root / f"{name}.tar"
-            if not path.is_file():
-                raise ShardError(f"shard {path} is listed in {root / MANIFEST} but missing")
+            path = location.local_dir / f"{name}.tar" if location.local_dir is not None else None
+            if path is not None and not path.is_file():
+                raise ShardError(f"shard {path} is listed in {location.local_dir / MANIFEST} but missing")
             if entry["samples"] > 0:  # a shard whose every model failed holds no sample
-                paths.append(path)
-                expected.append(int(entry["samples"]))
-        return cls(split, tuple(paths), tuple(expected))
+                urls.append(str(path) if path is not None else location.url(name))
+                expected.append(entry["samples"])
+                sha256.append(entry.get("sha256"))
+                local.append(path)
+        return cls(split, tuple(urls), tuple(expected), tuple(sha256), tuple(local))
 
 
-# ------------------------------------------------------------------------------ skipping
-class SkippedShards:
-    """Lenient mode: the shards found damaged, shared by every loader worker of a process.
+# ------------------------------------------------------------------------------ flags
+class ShardFlags:
+    """One shared byte per shard (set once, never cleared), seen by every loader worker of a
+    process: the shards skipped as damaged (lenient mode), or those whose checksum was verified.
+    Each rank keeps its own."""
 
-    One shared byte per shard (set once, never cleared), so the count is of distinct shards
-    however many readers hit the same one; each rank keeps its own.
-    """
-
-    def __init__(self, shards: Sequence[Path]) -> None:
+    def __init__(self, shards: Sequence[str]) -> None:
         self.shards = [str(s) for s in shards]
         # Shared memory that DataLoader workers inherit (fork) or receive at start (spawn).
         self._flags = multiprocessing.Array("b", max(1, len(self.shards)), lock=False)
 
     def mark(self, index: int) -> None:
         self._flags[index] = 1
+
+    def __contains__(self, index: int) -> bool:
+        return bool(self._flags[index])
 
     @property
     def names(self) -> List[str]:
@@ -157,107 +356,45 @@ class SkippedShards:
 
 
 # ---------------------------------------------------------------------------- one shard
-TAR_BLOCK = 512
-_END_OF_ARCHIVE = bytes(TAR_BLOCK)
-_REGULAR_FILE = (b"0", b"\0", b"7")
-_EXTENDED_HEADERS = (b"x", b"g", b"L", b"K")  # PAX and GNU long-name records
-
-
-class _NeedsTarfile(Exception):
-    """The shard uses a tar feature the fast reader leaves to ``tarfile``."""
-
-
-def _octal(field: bytes) -> int:
-    if field[:1] and field[0] & 0x80:  # base-256 number (GNU, for sizes of 8 GiB and more)
-        raise _NeedsTarfile
-    return int(field.strip(b" \0") or b"0", 8)
-
-
-def _fast_tar_members(shard: Path) -> Iterator[tuple[str, bytes]]:
-    """(name, data) of the regular files of a ustar archive, read block by block.
-
-    ``tarfile`` spends ~50 us of Python per member, and a sample has 3 + V members, about a
-    fifth of the loader's time; this reads the plain ustar headers the builder writes (checksum
-    verified) and raises _NeedsTarfile for anything else.
-    """
-    with open(shard, "rb") as stream:
-        while True:
-            header = stream.read(TAR_BLOCK)
-            if not header or header == _END_OF_ARCHIVE:
-                return  # a tar cut at a member boundary ends here too: the sample count catches it
-            if len(header) < TAR_BLOCK:
-                raise ShardError(f"truncated shard {shard}: a member header is cut short")
-            kind = header[156:157]
-            if kind in _EXTENDED_HEADERS:
-                raise _NeedsTarfile
-            try:
-                checksum = _octal(header[148:156])
-            except ValueError:
-                checksum = -1
-            if checksum != sum(header[:148]) + sum(header[156:]) + 8 * ord(" "):
-                raise ShardError(f"corrupt shard {shard}: bad checksum in the member header at byte "
-                                 f"{stream.tell() - TAR_BLOCK}")
-            size = _octal(header[124:136])
-            name = header[:100].split(b"\0", 1)[0]
-            if header[257:262] == b"ustar" and header[345:346] != b"\0":
-                name = header[345:500].split(b"\0", 1)[0] + b"/" + name
-            data = stream.read(size)
-            padding = stream.read(-size % TAR_BLOCK)
-            if len(data) < size or len(padding) < -size % TAR_BLOCK:
-                raise ShardError(f"truncated shard {shard}: member {name.decode(errors='replace')} is cut short")
-            if kind in _REGULAR_FILE:  # directories and links carry no sample data
-                yield name.decode("utf-8"), data
-
-
-def _tarfile_members(shard: Path) -> Iterator[tuple[str, bytes]]:
-    with tarfile.open(shard, "r") as tar:
-        for member in tar:
-            if member.isfile():
-                data = tar.extractfile(member).read()
-                if len(data) != member.size:
-                    raise ShardError(f"truncated shard {shard}: member {member.name} is cut short")
-                yield member.name, data
-
-
-def _tar_members(shard: Path) -> Iterator[tuple[str, bytes]]:
-    """Every regular file of the tar in order: the fast reader, or ``tarfile`` where needed."""
-    done = 0
+def iter_shard_samples(url: str, expected: Optional[int] = None,
+                       remote: RemoteOptions = RemoteOptions()) -> Iterator[Dict[str, Any]]:
+    """The raw samples (``{"__key__", "__url__", member suffix: bytes}``) of one shard, read by
+    webdataset's tar stages; raises ShardError naming the shard when it cannot be opened or
+    read, when a sample's members are not contiguous or one appears twice, or when the sample
+    count is not ``expected``."""
     try:
-        for member in _fast_tar_members(shard):
-            done += 1
-            yield member
-    except _NeedsTarfile:
-        yield from itertools.islice(_tarfile_members(shard), done, None)
-
-
-def iter_tar_samples(shard: Path, expected: Optional[int] = None) -> Iterator[Dict[str, Any]]:
-    """Group the members of one tar into raw samples by key (WebDataset's convention:
-    the key is the member name up to its first "."); raises ShardError naming the shard."""
-    current: Dict[str, Any] = {}
+        stream = open_url(url, remote)
+    except OSError as error:
+        raise ShardError(f"cannot open shard {url}: {error}") from error
+    files = tariterators.tar_file_expander([{"url": url, "stream": stream}], eof_value=None)
     seen: set[str] = set()
     count = 0
     try:
-        for name, data in _tar_members(shard):
-            key, _, suffix = name.partition(".")
-            if current and current["__key__"] != key:
-                count += 1
-                yield current
-                current = {}
-            if not current:
-                if key in seen:
-                    raise ShardError(f"shard {shard}: members of sample {key!r} are not contiguous")
-                seen.add(key)
-                current = {"__key__": key, "__url__": str(shard)}
-            current[suffix.lower()] = data
-    except (tarfile.TarError, EOFError, OSError, UnicodeDecodeError, ValueError) as error:
-        raise ShardError(f"corrupt or truncated shard {shard}: {error}") from error
-    if current:
-        count += 1
-        yield current
+        for raw in tariterators.group_by_keys(files):
+            key = raw["__key__"]
+            if "/" in key:
+                raise ShardError(f"shard {url}: member {key!r} is not a sample member (a path)")
+            if key in seen:
+                raise ShardError(f"shard {url}: members of sample {key!r} are not contiguous")
+            seen.add(key)
+            count += 1
+            yield raw
+        failure = _stream_failure(stream)
+        if failure:
+            raise ShardError(f"cannot read shard {url}: {failure}")
+    except ShardError:
+        raise
+    except Exception as error:  # tarfile, the pipe and group_by_keys raise many types
+        failure = _stream_failure(stream)
+        message = failure or (error.args[0] if error.args else type(error).__name__)
+        raise ShardError(f"corrupt or unreadable shard {url}: {message}") from error
+    finally:
+        _close(stream)
     if expected is not None and count != expected:
-        raise ShardError(f"truncated or altered shard {shard}: {count} samples, the manifest says {expected}")
+        raise ShardError(f"truncated or altered shard {url}: {count} samples, the manifest says {expected}")
 
 
+# ------------------------------------------------------------------------------ decoding
 def frame_count(raw: Dict[str, Any]) -> int:
     """The number of frames of a raw sample (``000.png`` ... ), checked to be contiguous."""
     frames = sorted(k for k in raw if k.endswith(".png") and k[:-4].isdigit())
@@ -303,105 +440,248 @@ def _inflate_unfiltered_png(data: bytes) -> Optional[np.ndarray]:
     return rows[:, 1:].reshape(height, width, 3)
 
 
-def _decode_png(data: bytes) -> np.ndarray:
-    """(H, W, 3) uint8 of one frame."""
+def decode_png_member(key: str, data: bytes) -> Optional[np.ndarray]:
+    """webdataset decoder handler of a sample's PNG members (``key`` is ".000.png" etc.):
+    a frame -> (H, W, 3) uint8 (the fast path, else Pillow); a depth map -> (H, W) uint16."""
+    if not key.endswith(".png"):
+        return None
+    from PIL import Image
+
+    if key.endswith(DEPTH_SUFFIX):
+        image = Image.open(io.BytesIO(data))
+        if image.mode not in ("I;16", "I;16B", "I"):
+            raise ValueError(f"a depth map must be a 16-bit grayscale PNG, this one is {image.mode}")
+        return np.asarray(image).astype(np.uint16)
     pixels = _inflate_unfiltered_png(data)
     if pixels is not None:
         return pixels
-    from PIL import Image
-
     image = Image.open(io.BytesIO(data))
     return np.asarray(image if image.mode == "RGB" else image.convert("RGB"))
 
 
-def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None) -> ModelSample:
-    """Decode one raw sample, PNG-decoding only the ``frames`` asked for (all by default).
-    Raises ShardError naming the shard and sample."""
+# PNG frames by the fast path, arrays (numpy's reader: no pickle) and JSON by webdataset's own handlers
+MEMBER_DECODER = autodecode.Decoder([decode_png_member])
+
+
+def _check_sample_arrays(arrays: Dict[str, np.ndarray], n_frames: int, where: str) -> None:
+    """Raise ShardError unless every array has the dtype, shape, finite values and code ranges
+    DESIGN.md §3 fixes (the model indexes embeddings and losses with the codes)."""
+    def bad(name: str, problem: str) -> ShardError:
+        return ShardError(f"sample {where}: {name} {problem}")
+
+    cad = arrays["cad.npy"]
+    if cad.dtype.kind not in "iu" or cad.ndim != 2 or cad.shape[1] != ROW_WIDTH \
+            or not 1 <= len(cad) <= MAX_TOTAL_LEN:
+        raise bad("cad.npy", f"is {cad.dtype} {cad.shape}, expected integers (N <= {MAX_TOTAL_LEN}, {ROW_WIDTH})")
+    commands, arguments = cad[:, 0].astype(np.int64), cad[:, 1:].astype(np.int64)
+    if commands.min() < 0 or commands.max() >= N_COMMANDS:
+        raise bad("cad.npy", f"has command code {int(commands[(commands < 0) | (commands >= N_COMMANDS)][0])}, "
+                  f"expected 0..{N_COMMANDS - 1}")
+    if arguments.min() < PAD_VAL or arguments.max() >= ARGS_DIM:
+        outside = arguments[(arguments < PAD_VAL) | (arguments >= ARGS_DIM)]
+        raise bad("cad.npy", f"has argument code {int(outside[0])}, expected {PAD_VAL}..{ARGS_DIM - 1}")
+    if commands[-1] != EOS_IDX:
+        raise bad("cad.npy", "does not end with EOS")
+    for name, shape in (("intrinsics.npy", (n_frames, 3, 3)), ("extrinsics.npy", (n_frames, 3, 4))):
+        if arrays[name].shape != shape:
+            raise bad(name, f"is {arrays[name].shape} for {n_frames} frames, expected {shape}")
+    points = arrays["points.npy"]
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise bad("points.npy", f"is {points.shape}, expected (P, 3)")
+    for name in ("intrinsics.npy", "extrinsics.npy", "points.npy"):
+        if arrays[name].dtype.kind != "f":
+            raise bad(name, f"is {arrays[name].dtype}, expected float32")
+        if not np.isfinite(arrays[name]).all():
+            raise bad(name, "holds NaN or infinity")
+
+
+def depth_scale(meta: Dict[str, Any], where: str) -> float:
+    """World units per depth count from ``meta.json``'s ``{"depth": {"encoding": "png16", "scale"}}``."""
+    depth = meta.get("depth")
+    if not isinstance(depth, dict) or depth.get("encoding") != "png16":
+        raise ShardError(f"sample {where}: has depth maps but meta.json records no "
+                         '{"depth": {"encoding": "png16", "scale": ...}}')
+    scale = depth.get("scale")
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
+        raise ShardError(f"sample {where}: meta.json depth scale {scale!r} is not a positive number")
+    return float(scale)
+
+
+def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None, depth: bool = True) -> ModelSample:
+    """Decode one raw sample, PNG-decoding only the ``frames`` asked for (all by default), and
+    their depth maps when the sample has them (and ``depth``). Every array is checked; raises
+    ShardError naming the shard and sample."""
     where = f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}"
+    n_frames = frame_count(raw)
+    frames = list(range(n_frames)) if frames is None else sorted(frames)
+    if frames and not 0 <= frames[0] <= frames[-1] < n_frames:
+        raise ShardError(f"sample {where}: frames {frames} asked of {n_frames}")
+    has_depth = any(k.endswith(DEPTH_SUFFIX) for k in raw)
+    wanted = [*ARRAY_MEMBERS, "meta.json", *(f"{i:03d}.png" for i in frames)]
+    if has_depth and depth:
+        wanted += [f"{i:03d}{DEPTH_SUFFIX}" for i in frames]
     try:
-        n_frames = frame_count(raw)
-        frames = list(range(n_frames)) if frames is None else sorted(frames)
-        if frames and not 0 <= frames[0] <= frames[-1] < n_frames:
-            raise ShardError(f"sample {where}: frames {frames} asked of {n_frames}")
-        decoded = [_decode_png(raw[f"{i:03d}.png"]) for i in frames]
-        images = np.stack(decoded) if decoded else np.empty((0, 0, 0, 3), np.uint8)  # (len(frames), H, W, 3)
-        arrays = {name: np.load(io.BytesIO(raw[name]), allow_pickle=False) for name in ARRAY_MEMBERS}
-        meta = json.loads(raw["meta.json"])
-    except ShardError:
-        raise
+        decoded = MEMBER_DECODER({name: raw[name] for name in wanted})
     except KeyError as error:
         raise ShardError(f"sample {where} lacks member {error.args[0]!r}") from error
-    except Exception as error:  # PIL, numpy and json raise many types for damaged members
-        raise ShardError(f"sample {where} cannot be decoded: {type(error).__name__}: {error}") from error
-    if arrays["intrinsics.npy"].shape != (n_frames, 3, 3) or arrays["extrinsics.npy"].shape != (n_frames, 3, 4):
-        raise ShardError(f"sample {where}: cameras {arrays['intrinsics.npy'].shape}, "
-                         f"{arrays['extrinsics.npy'].shape} for {n_frames} frames")
+    except autodecode.DecodingError as error:  # PIL, numpy and json raise many types for damaged members
+        cause = error.__cause__
+        raise ShardError(f"sample {where} cannot be decoded: member {error.k}: "
+                         f"{type(cause).__name__}: {cause}") from error
+    meta = decoded["meta.json"]
+    if not isinstance(meta, dict):
+        raise ShardError(f"sample {where}: meta.json is not an object")
+    _check_sample_arrays(decoded, n_frames, where)
+    images = [decoded[f"{i:03d}.png"] for i in frames]
+    images = np.stack(images) if images else np.empty((0, 0, 0, 3), np.uint8)  # (len(frames), H, W, 3)
+    depths = None
+    if has_depth and depth:
+        scale = depth_scale(meta, where)
+        maps = [decoded[f"{i:03d}{DEPTH_SUFFIX}"] for i in frames]
+        if any(m.shape != image.shape[:2] for m, image in zip(maps, images)):
+            raise ShardError(f"sample {where}: depth maps {maps[0].shape} do not match frames {images.shape[1:3]}")
+        depths = np.stack(maps).astype(np.float32) * np.float32(scale)  # (len(frames), H, W), 0 = background
     return ModelSample(id=meta.get("id", raw["__key__"]), images=images,
-                       intrinsics=arrays["intrinsics.npy"], extrinsics=arrays["extrinsics.npy"],
-                       cad=arrays["cad.npy"].astype(np.int64), points=arrays["points.npy"], meta=meta,
-                       frames=frames)
+                       intrinsics=decoded["intrinsics.npy"], extrinsics=decoded["extrinsics.npy"],
+                       cad=decoded["cad.npy"].astype(np.int64), points=decoded["points.npy"], meta=meta,
+                       frames=frames, depths=depths)
 
 
-def read_shard(shards: SplitShards, index: int, lenient: bool, skipped: Optional[SkippedShards],
-               damaged: Optional[set] = None) -> Iterator[Dict[str, Any]]:
-    """The raw samples of shard ``index``. In lenient mode a damaged shard ends early: it is
-    recorded in ``skipped`` (and its index added to ``damaged``) instead of raising."""
+def decode_depths(raw: Dict[str, Any], frames: Sequence[int]) -> Optional[np.ndarray]:
+    """(len(frames), H, W) float32 depth of ``frames`` in world units (0 = background), None for
+    a sample without depth maps; for a sample decoded without them (``decode_sample(depth=False)``)."""
+    if not any(k.endswith(DEPTH_SUFFIX) for k in raw):
+        return None
+    where = f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}"
+    meta = json.loads(raw["meta.json"])
+    scale = depth_scale(meta, where)
     try:
-        for raw in iter_tar_samples(shards.paths[index], shards.expected[index]):
-            raw["__shard__"] = index  # which shard to blame if the sample cannot be decoded
-            yield raw
-    except ShardError as error:
-        if not lenient:
-            raise
-        log.warning("skipping the rest of a damaged shard: %s", error)
-        if skipped is not None:
-            skipped.mark(index)
-        if damaged is not None:
-            damaged.add(index)
+        decoded = MEMBER_DECODER({f"{i:03d}{DEPTH_SUFFIX}": raw[f"{i:03d}{DEPTH_SUFFIX}"] for i in frames})
+    except KeyError as error:
+        raise ShardError(f"sample {where} lacks member {error.args[0]!r}") from error
+    except autodecode.DecodingError as error:
+        raise ShardError(f"sample {where} cannot be decoded: member {error.k}: {error.__cause__}") from error
+    return np.stack([decoded[f"{i:03d}{DEPTH_SUFFIX}"] for i in frames]).astype(np.float32) * np.float32(scale)
 
 
 # ------------------------------------------------------------------------ whole streams
-def iter_eval_samples(shards: SplitShards, slot: ReaderSlot, lenient: bool = False,
-                      skipped: Optional[SkippedShards] = None) -> Iterator[Dict[str, Any]]:
-    """Every sample of ``shards`` exactly once across all slots (see the module docstring)."""
-    index = 0
-    for shard_index in range(len(shards.paths)):
-        for raw in read_shard(shards, shard_index, lenient, skipped):
-            if index % slot.count == slot.index:
+@dataclass
+class ShardReader:
+    """The shards of one split as a loader reads them: counts and (local) checksums checked,
+    damaged shards skipped in lenient mode. Picklable, so loader workers get a copy whose
+    flags stay shared."""
+
+    shards: SplitShards
+    lenient: bool = False
+    verify_checksums: bool = True
+    remote: RemoteOptions = RemoteOptions()
+    skipped: ShardFlags = field(init=False)
+    verified: ShardFlags = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.skipped = ShardFlags(self.shards.urls)
+        self.verified = ShardFlags(self.shards.urls)
+
+    def _verify(self, index: int) -> None:
+        """Check a local shard's SHA-256 against the manifest, the first time it is opened."""
+        path = self.shards.local_paths[index] if self.shards.local_paths else None
+        expected = self.shards.sha256[index] if self.shards.sha256 else None
+        if not self.verify_checksums or path is None or not expected or index in self.verified:
+            return
+        try:
+            actual = file_sha256(path)
+        except OSError as error:
+            raise ShardError(f"cannot read shard {path}: {error}") from error
+        if actual != expected:
+            raise ShardError(f"shard {path} does not match its SHA-256 in the manifest (altered or damaged)")
+        self.verified.mark(index)
+
+    def read(self, index: int, damaged: Optional[set] = None) -> Iterator[Dict[str, Any]]:
+        """The raw samples of shard ``index``. In lenient mode a damaged shard ends early: it is
+        recorded in ``skipped`` (and its index added to ``damaged``) instead of raising."""
+        try:
+            self._verify(index)
+            for raw in iter_shard_samples(self.shards.urls[index], self.shards.expected[index], self.remote):
+                raw["__shard__"] = index  # which shard to blame if the sample cannot be decoded
                 yield raw
-            index += 1
+        except ShardError as error:
+            if not self.lenient:
+                raise
+            log.warning("skipping the rest of a damaged shard: %s", error)
+            self.skipped.mark(index)
+            if damaged is not None:
+                damaged.add(index)
 
+    def decode(self, raw: Dict[str, Any], frames: Optional[Sequence[int]] = None,
+               depth: bool = True) -> Optional[ModelSample]:
+        """:func:`decode_sample`, or in lenient mode None for a damaged sample (its shard recorded)."""
+        try:
+            return decode_sample(raw, frames, depth)
+        except ShardError:
+            if not self.lenient:
+                raise
+            self.skipped.mark(raw["__shard__"])
+            return None
 
-def iter_train_samples(shards: SplitShards, slot: ReaderSlot, seed: int, epoch: int, lenient: bool = False,
-                       skipped: Optional[SkippedShards] = None) -> Iterator[Dict[str, Any]]:
-    """An endless, seeded stream over this slot's part of the training shards in ``epoch``."""
-    if not shards.paths:
-        raise ShardError(f"no training samples: the manifest lists no non-empty {shards.split} shard")
-    # The same permutation on every reader (it depends on the epoch only), then dealt round-robin.
-    order = np.random.default_rng([seed, epoch]).permutation(len(shards.paths)).tolist()
-    by_shard = len(order) >= slot.count
-    mine = order[slot.index::slot.count] if by_shard else order
-    keep_all = False
-    damaged: set[int] = set()  # lenient mode: damaged shards are not read again by this reader
-    rng = np.random.default_rng([seed, epoch, slot.index])
-    while True:
-        produced = 0
-        position = 0  # running sample index over the cycle, by which samples are dealt
-        # Dealing samples needs the same order on every reader; dealing shards does not.
-        cycle = [mine[i] for i in rng.permutation(len(mine))] if by_shard else mine
-        for shard_index in cycle:
-            if shard_index in damaged:
-                continue
-            for raw in read_shard(shards, shard_index, lenient, skipped, damaged):
-                if keep_all or by_shard or position % slot.count == slot.index:
-                    produced += 1
+    def keep_frames(self, raw: Dict[str, Any], sample: ModelSample, frames: Sequence[int]) -> Optional[ModelSample]:
+        """``sample`` reduced to ``frames`` with their depth maps when the shard has them (an
+        evaluation decodes every frame for its view policy, then the depth of the chosen ones);
+        in lenient mode None for a damaged depth map."""
+        frames = sorted(frames)
+        try:
+            depths = decode_depths(raw, frames)
+        except ShardError:
+            if not self.lenient:
+                raise
+            self.skipped.mark(raw["__shard__"])
+            return None
+        rows = [sample.frames.index(f) for f in frames]
+        return dataclasses.replace(sample, images=sample.images[rows], frames=frames, depths=depths)
+
+    def eval_samples(self, slot: ReaderSlot = ReaderSlot()) -> Iterator[Dict[str, Any]]:
+        """Every sample of the split exactly once across all slots (see the module docstring)."""
+        index = 0
+        for shard_index in range(len(self.shards.urls)):
+            for raw in self.read(shard_index):
+                if index % slot.count == slot.index:
                     yield raw
-                position += 1
-        if produced == 0:
-            if keep_all:
-                raise ShardError(f"no readable training samples in {[str(p) for p in shards.paths]}")
-            # This reader has nothing of its own (fewer samples than readers, or only damaged
-            # shards), and a rank without batches would hang DDP: read everything instead.
-            log.warning("reader %d of %d has no training samples of its own; reading all %d shards",
-                        slot.index, slot.count, len(order))
-            keep_all, by_shard, mine = True, False, order
+                index += 1
+
+    def train_samples(self, slot: ReaderSlot, seed: int, epoch: int) -> Iterator[Dict[str, Any]]:
+        """An endless, seeded stream over this slot's part of the training shards in ``epoch``."""
+        n_shards = len(self.shards.urls)
+        if not n_shards:
+            raise ShardError(f"no training samples: the manifest lists no non-empty {self.shards.split} shard")
+        # The same permutation on every reader (it depends on the epoch only), then dealt round-robin.
+        order = np.random.default_rng([seed, epoch]).permutation(n_shards).tolist()
+        by_shard = len(order) >= slot.count
+        mine = order[slot.index::slot.count] if by_shard else order
+        keep_all = False
+        damaged: set[int] = set()  # lenient mode: damaged shards are not read again by this reader
+        rng = np.random.default_rng([seed, epoch, slot.index])
+        while True:
+            produced = 0
+            position = 0  # running sample index over the cycle, by which samples are dealt
+            # Dealing samples needs the same order on every reader; dealing shards does not.
+            cycle = [mine[i] for i in rng.permutation(len(mine))] if by_shard else mine
+            for shard_index in cycle:
+                if shard_index in damaged:
+                    continue
+                for raw in self.read(shard_index, damaged):
+                    if keep_all or by_shard or position % slot.count == slot.index:
+                        produced += 1
+                        yield raw
+                    position += 1
+            if produced == 0:
+                if keep_all:
+                    raise ShardError(f"no readable training samples in {list(self.shards.urls)}")
+                # This reader has nothing of its own (fewer samples than readers, or only damaged
+                # shards), and a rank without batches would hang DDP: read everything instead.
+                log.warning("reader %d of %d has no training samples of its own; reading all %d shards",
+                            slot.index, slot.count, len(order))
+                keep_all, by_shard, mine = True, False, order
+
+
+def iter_split_samples(root: str | Path, split: str) -> Iterator[Dict[str, Any]]:
+    """Every raw sample of ``split`` in shard order (counts and checksums checked)."""
+    return ShardReader(SplitShards.from_manifest(root, split)).eval_samples()
