@@ -34,6 +34,10 @@ from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 log = logging.getLogger(__name__)
 
 
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN or infinite loss; stopping keeps the checkpoints saved so far."""
+
+
 class CadReconModule(pl.LightningModule):
     """VGGT-CAD (paper §III).
 
@@ -178,6 +182,14 @@ class CadReconModule(pl.LightningModule):
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=batch_size,
                       prog_bar=False)
         self.log("train/loss_step", losses["loss"].detach(), prog_bar=True, batch_size=batch_size)
+        # A non-finite loss would step NaN into every weight and the next checkpoint would save
+        # them over good ones; all ranks decide together, so none is left waiting in DDP.
+        finite = bool(torch.isfinite(losses["loss"].detach()))
+        if not self.trainer.strategy.reduce_boolean_decision(finite, all=True):
+            bad = sorted(k for k, v in losses.items() if not torch.isfinite(v.detach()).all())
+            raise NonFiniteLossError(f"non-finite training loss at step {self.global_step} ({', '.join(bad) or 'on another rank'}; "
+                                     f"batch {list(batch.get('id', []))}): stopped before the optimizer step, "
+                                     "checkpoints saved so far are kept")
         return losses["loss"]
 
     def configure_optimizers(self) -> Dict[str, Any]:
