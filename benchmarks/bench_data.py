@@ -15,6 +15,10 @@
    ``uniform`` and ``gad`` (every one of the 36 frames decoded for the policy).
 4. Scale: a build of ``--scale-models`` synthetic models (time, size on disk), extrapolated to
    the paper's 208,853 models.
+5. Reader (``--reader-only`` runs just this and replaces its section of the results file): the
+   training loader of this tree against the one of git revision ``--baseline-rev`` (the
+   hand-written tar reader before webdataset's), each in its own process, alternating, on the
+   shards of 2.; and the cost of checking every local shard's SHA-256 when first opened.
 """
 
 from __future__ import annotations
@@ -49,6 +53,122 @@ def cpu_model() -> str:
 def children_cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     return usage.ru_utime + usage.ru_stime
+
+
+# One loader measurement in a fresh process, on the code tree given first (this one or a baseline's).
+LOADER_PROCESS = r"""
+import json, sys, time, resource
+tree, root, workers, batches, size, options = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), json.loads(sys.argv[6])
+sys.path.insert(0, tree)
+import torch
+torch.set_num_threads(1)
+from torch.utils.data import DataLoader
+from cadrecon.data.datamodule import ShardDataModule
+dm = ShardDataModule(root, batch_size=8, num_workers=workers, image_size=size, train_views=(8, 8), eval_views=8,
+                     shuffle_buffer=16, **options)
+stream = dm.train_stream()
+stream.batches_per_rank = batches
+loader = DataLoader(stream, batch_size=None, num_workers=workers)
+def cpu():
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+started, used = time.perf_counter(), cpu()
+samples = sum(batch["images"].shape[0] for batch in loader)
+wall, used = time.perf_counter() - started, cpu() - used
+print(json.dumps({"samples": samples, "per_s_wall": samples / wall, "per_cpu_s": samples / used}))
+"""
+
+
+def loader_in_process(tree: Path, root: Path, workers: int, batches: int, options: Dict[str, Any]) -> Dict[str, float]:
+    done = subprocess.run([sys.executable, "-c", LOADER_PROCESS, str(tree), str(root), str(workers), str(batches),
+                           str(SIZE), json.dumps(options)], check=True, capture_output=True, text=True, cwd=tree)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def baseline_tree(revision: str, work: Path) -> Path:
+    """The ``cadrecon`` package of git ``revision``, extracted under ``work``."""
+    out = work / f"baseline-{revision}"
+    if not (out / "cadrecon").is_dir():
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", revision, "cadrecon"], check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(out)], input=archive, check=True)
+    return out
+
+
+def reader_comparison(root: Path, revision: str, work: Path, batches: int, rounds: int) -> Dict[str, Any]:
+    """Training loader samples/s (0 workers) of the baseline revision and of this tree, alternating
+    ``rounds`` times (the median of each); and this tree's with the checksums not verified."""
+    import hashlib
+    import statistics
+
+    baseline = baseline_tree(revision, work)
+    runs: Dict[str, List[Dict[str, float]]] = {"old": [], "new": [], "new, no checksum": []}
+    for _ in range(rounds):
+        runs["old"].append(loader_in_process(baseline, root, 0, batches, {}))
+        runs["new"].append(loader_in_process(ROOT, root, 0, batches, {}))
+        runs["new, no checksum"].append(loader_in_process(ROOT, root, 0, batches, {"verify_checksums": False}))
+    median = {name: {key: statistics.median(r[key] for r in results) for key in ("per_s_wall", "per_cpu_s")}
+              for name, results in runs.items()}
+    shards = sorted(root.glob("*.tar"))
+    started = time.process_time()
+    for path in shards:
+        hashlib.sha256(path.read_bytes()).hexdigest()
+    sha_s = time.process_time() - started
+    size = sum(p.stat().st_size for p in shards)
+    samples = json.loads((root / "manifest.json").read_text())["models"]["written"]
+    return {"revision": revision, "rounds": rounds, "samples": runs["new"][0]["samples"], "median": median,
+            "sha_mib_per_s": size / 2**20 / sha_s, "sha_ms_per_sample": 1000 * sha_s / samples,
+            "dataset_samples": samples}
+
+
+def reader_lines(result: Dict[str, Any], command: str) -> List[str]:
+    m = result["median"]
+    ratio = m["new"]["per_s_wall"] / m["old"]["per_s_wall"]
+    ratio_cpu = m["new"]["per_cpu_s"] / m["old"]["per_cpu_s"]
+    return [
+        READER_HEADING,
+        "",
+        f"- date: {datetime.date.today().isoformat()}; machine: {cpu_model()}, {os.cpu_count()} cores, shared "
+        f"with other engineers' jobs (load average {os.getloadavg()[0]:.1f} at the end)",
+        f"- command: `{command}`",
+        f"- training loader, 0 workers, batch 8 of 8 views of 36 at {SIZE}^2, {result['samples']} samples per run, "
+        f"median of {result['rounds']} alternating runs, each in a fresh process",
+        "",
+        "| reader | samples/s wall | samples per CPU-second |",
+        "|---|---|---|",
+        f"| hand-written ustar reader (git `{result['revision']}`) | {m['old']['per_s_wall']:.0f} | "
+        f"{m['old']['per_cpu_s']:.0f} |",
+        f"| webdataset tar stages + fast PNG decoder stage, SHA-256 checked | {m['new']['per_s_wall']:.0f} | "
+        f"{m['new']['per_cpu_s']:.0f} |",
+        f"| same, `verify_checksums: false` | {m['new, no checksum']['per_s_wall']:.0f} | "
+        f"{m['new, no checksum']['per_cpu_s']:.0f} |",
+        "",
+        f"New / old: {ratio:.2f}x wall, {ratio_cpu:.2f}x per CPU-second.",
+        f"SHA-256 of the local shards: {result['sha_mib_per_s']:.0f} MiB/s, {result['sha_ms_per_sample']:.2f} ms "
+        f"per sample, {100 * result['sha_ms_per_sample'] * m['new']['per_cpu_s'] / 1000:.0f}% of the new loader's "
+        "CPU time per sample, paid once per shard per process (loader workers share the flag): in the first "
+        f"epoch only (this run reads each of its {result['dataset_samples']} samples several times; the rows "
+        "with and without the check differ by about that much plus the machine's noise).",
+        "",
+        "Where the time goes (`python -m cProfile` of one shard): webdataset reads members with `tarfile`'s",
+        "stream mode, about 30 us of Python per member header (parse, checksum) where the deleted ustar reader",
+        f"spent 7 us; a sample has {VIEWS + 5} members, about 1.1 ms per sample, which decoding (the same fast",
+        "PNG path, now a webdataset `Decoder` handler) does not win back.",
+    ]
+
+
+READER_HEADING = "## Reader: webdataset pipeline vs the hand-written tar reader"
+
+
+def write_reader_section(output: Path, lines: List[str]) -> None:
+    """Replace (or append) the reader section of the results file, keeping the rest."""
+    text = output.read_text() if output.is_file() else ""
+    head, _, tail = text.partition(READER_HEADING)
+    rest = tail.split("\n## ", 1)[1] if "\n## " in tail else ""
+    kept = head.rstrip("\n") + "\n\n" + "\n".join(lines) + "\n"
+    output.write_text(kept + ("\n## " + rest if rest else ""))
 
 
 def stage_costs(n: int) -> Dict[str, float]:
@@ -161,6 +281,11 @@ def main() -> None:
     parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "data.md"))
     parser.add_argument("--reuse", action="store_true",
                         help="keep finished builds of the same commands in --workdir (their recorded times)")
+    parser.add_argument("--baseline-rev", default="053e15b",
+                        help="git revision whose reader the loader is compared with (section 5)")
+    parser.add_argument("--reader-rounds", type=int, default=3)
+    parser.add_argument("--reader-only", action="store_true",
+                        help="only section 5, on the synth build of --workdir (built if missing)")
     args = parser.parse_args()
     import torch
 
@@ -171,6 +296,16 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     build_args = ["--views", str(VIEWS), "--size", str(SIZE), "--workers", str(args.workers), "--shard-size", "64"]
 
+    if args.reader_only:
+        synth = run_build(["--source", "synth", "-n", str(args.models), "--seed", "1", *build_args], work / "synth",
+                          True)
+        result = reader_comparison(work / "synth", args.baseline_rev, work, args.loader_batches, args.reader_rounds)
+        print("reader:", result, flush=True)
+        command = (f"python benchmarks/bench_data.py --reader-only --models {args.models} --loader-batches "
+                   f"{args.loader_batches} --baseline-rev {args.baseline_rev} --reader-rounds {args.reader_rounds}")
+        write_reader_section(Path(args.output), reader_lines(result, command))
+        print(f"wrote {args.output}")
+        return
     stages = stage_costs(args.stage_models)
     print("stages (CPU ms/model):", {k: round(v, 1) for k, v in stages.items()}, flush=True)
     synth = run_build(["--source", "synth", "-n", str(args.models), "--seed", "1", *build_args], work / "synth",
@@ -264,6 +399,10 @@ def main() -> None:
             + (" (this build was kept from an earlier run of this script: `--reuse`)" if scale["reused"] else ""),
         ]
     Path(args.output).write_text("\n".join(lines) + "\n")
+    reader = reader_comparison(work / "synth", args.baseline_rev, work, args.loader_batches, args.reader_rounds)
+    print("reader:", reader, flush=True)
+    write_reader_section(Path(args.output), reader_lines(reader, f"python benchmarks/bench_data.py --models "
+                                                                 f"{args.models} --baseline-rev {args.baseline_rev}"))
     print(f"wrote {args.output}")
 
 

@@ -68,9 +68,16 @@ def main(argv: Optional[List[str]] = None) -> None:
     command, rest = argv[0], argv[1:]
     log_to_stderr()
     if command in LIGHTNING_COMMANDS:
+        from cadrecon.data.reading import ShardError
         from cadrecon.train import run_lightning_cli
 
-        run_lightning_cli(argv)
+        try:
+            run_lightning_cli(argv)
+        except ShardError as error:  # unreadable shards or data.root: a usage error naming them
+            # raised in a loader worker, the message carries that worker's traceback: its last line is the error
+            message = str(error).strip().splitlines()[-1].split("ShardError: ", 1)[-1]
+            print(f"cadrecon {command}: error: {message}", file=sys.stderr)
+            raise SystemExit(2) from error
         return
     if command in LEAF_COMMANDS:
         importlib.import_module(LEAF_COMMANDS[command][0]).main(rest)
