@@ -30,6 +30,10 @@ Launchers: ``local`` runs ``cadrecon fit`` / ``cadrecon test`` subprocesses one 
 ``print`` writes the configs and prints one command line per variant; ``slurm`` writes a job
 array (one task per variant) and a submit script that makes the test-only tasks wait for the
 tasks that train their checkpoints. Rerunning the sweep locally afterwards collects the metrics.
+A SLURM task asks for ``--nodes N`` (``--nodes`` of the sweep, ``trainer.num_nodes`` of every fit)
+x ``--ntasks-per-node`` = the fit's ``trainer.devices``, the layout Lightning's SLURM environment
+expects, and runs every ``cadrecon fit`` through ``srun`` (one process per device on every node)
+and every ``cadrecon test`` through ``srun`` on one device (``--srun``).
 """
 
 from __future__ import annotations
@@ -308,21 +312,30 @@ class SweepPlan:
         return next(s for s in self.steps if s.name == name)
 
 
+def shards_root(shards: str) -> str:
+    """``--shards`` as ``data.root``: a local folder made absolute, a URL or ``pipe:`` as given."""
+    from cadrecon.data.reading import shard_location
+
+    local = shard_location(shards).local_dir
+    return shards if local is None else str(Path(shards).resolve())
+
+
 def plan_sweep(ablations: Sequence[Ablation], scale: str, out: Path, extra_configs: Sequence[Path] = (),
                shards: Optional[str] = None, only: Optional[Sequence[str]] = None,
-               resolver: Optional[ConfigResolver] = None) -> SweepPlan:
+               resolver: Optional[ConfigResolver] = None, nodes: int = 1) -> SweepPlan:
     """Resolve every variant's configs: the variants that train (of every file) first, then the
     ones that test their checkpoints. A variant whose training config equals an earlier one's (or
     a finished run's in ``out``) tests that checkpoint instead of training; a name in several
     files must mean the same config. ``only`` keeps those variants and the variants that train
-    their checkpoints."""
+    their checkpoints. ``nodes`` sets ``trainer.num_nodes`` of every training config."""
     ablations = list(ablations)
     resolver = resolver or shared_resolver()
     out = Path(out).resolve()
     for path in extra_configs:
         if not Path(path).is_file():
             raise AblationError(f"config not found: {path}")
-    common = {"data.root": str(Path(shards).resolve())} if shards else {}
+    common = {"data.root": shards_root(shards)} if shards else {}
+    on_nodes = {"trainer.num_nodes": nodes} if nodes != 1 else {}
     defined = {name for ablation in ablations for name in ablation.variants}
     unknown = [n for n in only or () if n not in defined]
     if unknown:
@@ -353,7 +366,7 @@ def plan_sweep(ablations: Sequence[Ablation], scale: str, out: Path, extra_confi
         for variant in [v for v in variants if v.trains] + [v for v in variants if not v.trains]:
             name = variant.name
             if variant.trains:
-                fit = place(resolve(variant, variant.train), out / name, out / name / "checkpoints")
+                fit = place(resolve(variant, {**variant.train, **on_nodes}), out / name, out / name / "checkpoints")
                 test = _test_placed(resolve(variant, {**variant.train, **variant.test}), out, name)
                 fit_fp = fingerprint(fit)
                 finished = _find_finished(out, "fit_fingerprint", fit_fp, exclude=name) if out.is_dir() else None
@@ -447,6 +460,13 @@ def cli_command(*args: str) -> List[str]:
     return [sys.executable, "-m", "cadrecon.cli", *args]
 
 
+# Inside a SLURM job (``--srun``): a fit on every task of the allocation (Lightning reads its ranks
+# from srun's environment), a test on one task and one device of the first node.
+SRUN_FIT = ["srun", "--kill-on-bad-exit=1"]
+SRUN_TEST = ["srun", "--nodes=1", "--ntasks=1", "--ntasks-per-node=1", "--kill-on-bad-exit=1"]
+ONE_DEVICE = ["--trainer.devices=1", "--trainer.num_nodes=1"]
+
+
 def _run_logged(command: List[str], log_path: Path) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("WANDB_MODE", "offline")
@@ -463,8 +483,8 @@ def _progress(text: str) -> None:
 class LocalRunner:
     """Runs a plan's steps one after another on this machine; every outcome goes to run.json."""
 
-    def __init__(self, plan: SweepPlan) -> None:
-        self.plan = plan
+    def __init__(self, plan: SweepPlan, srun: bool = False) -> None:
+        self.plan, self.srun = plan, srun
         self._params: Dict[str, Dict[str, Any]] = {}  # fit fingerprint -> parameter counts
 
     def run(self) -> Dict[str, str]:
@@ -546,7 +566,7 @@ class LocalRunner:
             _progress(f"{prefix}: checkpoint of {twin.name} (same training config)")
             self._update(step, checkpoint_from=twin.name)
             return Path(_record(twin)["checkpoint"])
-        command = cli_command("fit", "-c", str(paths.fit_config))
+        command = [*(SRUN_FIT if self.srun else []), *cli_command("fit", "-c", str(paths.fit_config))]
         last = paths.checkpoints / "last.ckpt"
         if last.is_file():  # an interrupted sweep: continue the run where it stopped
             command.append(f"--ckpt_path={last}")
@@ -573,6 +593,8 @@ class LocalRunner:
         _progress(f"{prefix}: testing {checkpoint.name} of {checkpoint.parent.parent.name} (log: {paths.test_log})")
         started = time.time()
         command = cli_command("test", "-c", str(paths.config), f"--ckpt_path={checkpoint}")
+        if self.srun:
+            command = [*SRUN_TEST, *command, *ONE_DEVICE]
         if _run_logged(command, paths.test_log) != 0:
             raise StepFailed(f"cadrecon test failed (log: {paths.test_log}):\n{_tail(paths.test_log)}")
         written = list(paths.test_dir.rglob("test_metrics.json"))
@@ -633,23 +655,26 @@ def _write_configs(plan: SweepPlan, step: Step, paths: VariantPaths) -> None:
     write_json(paths.record, record)
 
 
-def write_slurm(plan: SweepPlan, sweep_args: Sequence[str]) -> Path:
-    """DIR/sweep.sbatch (a job array, task i = variant i) and DIR/submit.sh, which submits the
-    training tasks and then the test-only tasks with a dependency on the tasks they need."""
+def write_slurm(plan: SweepPlan, sweep_args: Sequence[str], nodes: int = 1) -> Path:
+    """DIR/sweep.sbatch (a job array, task i = variant i, each on ``nodes`` nodes x one task per
+    device) and DIR/submit.sh, which submits the training tasks and then the test-only tasks with a
+    dependency on the tasks they need."""
     steps = [s for s in plan.steps if not VariantPaths(plan.out / s.name).metrics.is_file()]
     for step in steps:
         _write_configs(plan, step, VariantPaths(plan.out / step.name))
     names = [s.name for s in steps]
     fit = next((s.fit_config for s in steps if s.trains), plan.steps[0].test_config)
     devices = fit["trainer"].get("devices", 1)
+    devices = devices if isinstance(devices, int) and devices > 0 else 1  # "auto" or a list: one task
     gpus = f"#SBATCH --gres=gpu:{devices}\n" if fit["trainer"].get("accelerator") in ("gpu", "cuda") else ""
-    sweep_command = shlex.join(["cadrecon", "sweep", *sweep_args])
+    sweep_command = shlex.join(["cadrecon", "sweep", *sweep_args, "--srun"])
     script = plan.out / "sweep.sbatch"
     script.write_text(
         "#!/bin/bash\n"
         f"#SBATCH --job-name=cadrecon-{plan.ablations[0].name if len(plan.ablations) == 1 else 'sweep'}\n"
         f"#SBATCH --output={plan.out}/slurm-%A_%a.out\n"
-        "#SBATCH --nodes=1\n#SBATCH --ntasks-per-node=1\n"  # Lightning starts one process per device
+        # Lightning under SLURM: srun starts one process per device, on every node
+        f"#SBATCH --nodes={nodes}\n#SBATCH --ntasks-per-node={devices}\n"
         f"{gpus}"
         "# add --time, --partition, --account, --cpus-per-task as your cluster requires\n"
         f"# one array task per variant; submit with: bash {plan.out}/submit.sh\n"
@@ -673,21 +698,26 @@ def write_slurm(plan: SweepPlan, sweep_args: Sequence[str]) -> Path:
 
 # ------------------------------------------------------------------------------- main
 def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: Optional[Sequence[str]] = None,
-          launcher: str = "local", shards: Optional[str] = None, config: Sequence[str] = ()) -> Dict[str, Any]:
+          launcher: str = "local", shards: Optional[str] = None, config: Sequence[str] = (), nodes: int = 1,
+          srun: bool = False) -> Dict[str, Any]:
     """Run (``local``), print (``print``) or write a SLURM array for (``slurm``) every variant of
     the ablation files; returns the sweep summary (DIR/sweep.json's content, plus ``statuses``
-    of this run's variants for ``local``)."""
+    of this run's variants for ``local``). ``nodes``: nodes per training run; ``srun``: run the
+    commands through srun (inside a SLURM job, as the ``slurm`` launcher's tasks do)."""
+    if nodes < 1:
+        raise AblationError(f"--nodes must be at least 1, got {nodes}")
     if launcher not in LAUNCHERS:
         raise AblationError(f"launcher must be one of {', '.join(LAUNCHERS)}, got {launcher!r}")
     loaded = [load_ablation(a) for a in ([ablations] if isinstance(ablations, (str, Path)) else ablations)]
     _progress(f"resolving {sum(len(a.variants) for a in loaded)} variants of "
               f"{', '.join(str(a.path) for a in loaded)} at scale {scale}")
-    plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only)
+    plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only, nodes=nodes)
     plan.out.mkdir(parents=True, exist_ok=True)
     summary = rebuild_summary(plan.out, loaded, scale)  # a report of DIR has the tables while runs go on
     # this sweep again, as a command (what cluster tasks run, and what collects printed runs)
     args = [*(str(a.path.resolve()) for a in loaded), "-o", str(plan.out), "--scale", scale]
-    args += ["--shards", str(Path(shards).resolve())] if shards else []
+    args += ["--shards", shards_root(shards)] if shards else []
+    args += ["--nodes", str(nodes)] if nodes != 1 else []
     args += [a for c in config for a in ("--config", str(Path(c).resolve()))]
     if launcher == "print":
         print("\n".join(print_commands(plan)))
@@ -695,11 +725,11 @@ def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: 
         print(f"# then collect the metrics (runs nothing that finished): {shlex.join(collect)}")
         summary = rebuild_summary(plan.out)
     elif launcher == "slurm":
-        script = write_slurm(plan, args)
+        script = write_slurm(plan, args, nodes)
         print(f"bash {plan.out / 'submit.sh'}   # submits {script}")
         summary = rebuild_summary(plan.out)
     else:
-        statuses = LocalRunner(plan).run()
+        statuses = LocalRunner(plan, srun).run()
         summary = {**rebuild_summary(plan.out), "statuses": statuses}
     return summary
 
@@ -717,13 +747,18 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
                         help="local: run here, one after another; print: print the commands; "
                              "slurm: write a job array (default: local)")
-    parser.add_argument("--shards", default=None, help="shard folder (sets data.root)")
+    parser.add_argument("--shards", default=None,
+                        help="shard folder, URL or pattern (sets data.root; see `cadrecon fit --data.root`)")
+    parser.add_argument("--nodes", type=int, default=1,
+                        help="nodes per training run (trainer.num_nodes; the slurm launcher asks for them)")
+    parser.add_argument("--srun", action="store_true",
+                        help="run fit/test through srun: what the slurm launcher's tasks do inside their job")
     parser.add_argument("--config", action="append", default=[], metavar="FILE",
                         help="extra config applied after the base, before the variant (repeatable)")
     options = parser.parse_args(argv)
     try:
         summary = sweep(options.ablations, options.out, options.scale, options.only, options.launcher,
-                        options.shards, options.config)
+                        options.shards, options.config, options.nodes, options.srun)
     except (AblationError, TableSpecError) as error:
         parser.error(str(error))
     if options.launcher == "local":

@@ -214,3 +214,61 @@ def test_sweeps_at_test_scale_and_their_report(tiny_shards, tmp_path):
     assert compared == 5 + 5 + 5 + 5  # aggregator: mean, attention; lambda table: random, paper setting
     html = paths["html"].read_text()
     assert html.count("<h3>") == 2 and "w=" in html  # two gallery items with their view weights
+
+
+def test_slurm_two_nodes_of_four_gpus_with_shards_from_a_url(tmp_path, monkeypatch):
+    """The paper's config on 2 nodes x 4 GPUs: the job asks for what Lightning's SLURM environment
+    checks (tasks per node = devices, nodes = num_nodes), a fit runs on every task through srun,
+    a test on one device, and the shards come from the URL as given."""
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    ablation = tmp_path / "paper.yaml"
+    ablation.write_text(yaml.safe_dump({
+        "base": {"paper": str(ROOT / "configs" / "full.yaml")},
+        "table": {"columns": ["acc_cmd"], "rows": [{"label": v, "variant": v} for v in ("attention", "random")]},
+        "variants": {"attention": {}, "random": {"checkpoint_from": "attention", "test": {"data.selection": "random"}}}}))
+    out, url = tmp_path / "sweep", "https://data.example.org/cadrecon/shards"
+    sweep(str(ablation), str(out), scale="paper", launcher="slurm", shards=url, nodes=2)
+    script = (out / "sweep.sbatch").read_text()
+    assert "#SBATCH --nodes=2\n#SBATCH --ntasks-per-node=4\n#SBATCH --gres=gpu:4\n" in script
+    assert f"--shards {url} --nodes 2 --srun --launcher local --only" in script
+    assert subprocess.run(["bash", "-n", str(out / "sweep.sbatch")]).returncode == 0
+    fit = yaml.safe_load(VariantPaths(out / "attention").fit_config.read_text())
+    assert fit["trainer"]["num_nodes"] == 2 and fit["trainer"]["devices"] == 4
+    assert fit["trainer"]["strategy"] == "ddp" and fit["trainer"]["accelerator"] == "gpu"
+    assert fit["data"]["root"] == url
+    test = yaml.safe_load(VariantPaths(out / "random").config.read_text())
+    assert test["trainer"].get("num_nodes", 1) == 1 and test["data"]["root"] == url
+
+    # one task of that job (rank 5 = node 1, GPU 1), as srun starts it: Lightning accepts the layout
+    for name, value in {"SLURM_NTASKS": "8", "SLURM_NTASKS_PER_NODE": "4", "SLURM_NNODES": "2",
+                        "SLURM_JOB_NAME": "cadrecon-paper", "SLURM_PROCID": "5", "SLURM_LOCALID": "1",
+                        "SLURM_NODEID": "1", "SLURM_NODELIST": "gpu[01-02]"}.items():
+        monkeypatch.setenv(name, value)
+    assert SLURMEnvironment.detect()
+    environment = SLURMEnvironment()
+    environment.validate_settings(num_devices=fit["trainer"]["devices"], num_nodes=fit["trainer"]["num_nodes"])
+    assert (environment.world_size(), environment.global_rank(), environment.local_rank(),
+            environment.node_rank()) == (8, 5, 1, 1)
+    assert environment.main_address == "gpu01"
+
+    commands = []
+
+    def run_logged(command, log_path):  # what the task's runner starts, faked
+        commands.append(command)
+        config = yaml.safe_load(Path(command[command.index("-c") + 1]).read_text())
+        if "fit" in command:
+            Path(config["checkpoint"]["dirpath"]).mkdir(parents=True, exist_ok=True)
+            (Path(config["checkpoint"]["dirpath"]) / "last.ckpt").write_bytes(b"weights")
+        else:
+            metrics = Path(config["trainer"]["default_root_dir"]) / "csv" / "version_0" / "test_metrics.json"
+            metrics.parent.mkdir(parents=True)
+            metrics.write_text(json.dumps({"acc_cmd": 0.5}))
+        return 0
+
+    monkeypatch.setattr(sweep_module, "_run_logged", run_logged)
+    sweep(str(ablation), str(out), scale="paper", shards=url, nodes=2, srun=True, only=["attention"])
+    fit_command, test_command = commands
+    assert fit_command[:2] == ["srun", "--kill-on-bad-exit=1"] and fit_command[4:6] == ["cadrecon.cli", "fit"]
+    assert test_command[:5] == ["srun", "--nodes=1", "--ntasks=1", "--ntasks-per-node=1", "--kill-on-bad-exit=1"]
+    assert test_command[-2:] == ["--trainer.devices=1", "--trainer.num_nodes=1"]
