@@ -182,3 +182,17 @@ def test_depth_maps_without_their_scale_are_named(tmp_path: Path) -> None:
     root = write_dataset(tmp_path, {"train": [members], "test": [members]})
     with pytest.raises(ShardError, match=r"test-000000.tar:k000: has depth maps but meta.json records no"):
         list(datamodule(root).test_dataloader())
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda m: m["shards"].update({"../outside": m["shards"].pop("test-000000")}), r"'../outside' is not a shard name"),
+    (lambda m: m["shards"]["test-000000"].update(samples="2"), r"shard 'test-000000' has no valid 'split', 'samples'"),
+    (lambda m: m.update(shards=[]), r"is not a shard manifest"),
+])
+def test_a_manifest_of_the_wrong_shape_is_named(tmp_path: Path, change, message) -> None:
+    root = write_dataset(tmp_path, {"train": [sample_members(0)], "test": [sample_members(0), sample_members(1)]})
+    manifest = json.loads((root / "manifest.json").read_text())
+    change(manifest)
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ShardError, match=rf"{root / 'manifest.json'}.*{message}"):
+        datamodule(root).test_dataloader()

@@ -134,27 +134,25 @@ def open_url(url: str, remote: RemoteOptions = RemoteOptions()) -> Any:
 
 
 def _close(stream: Any) -> None:
-    """Close ``stream``; a command still running after its timeout is killed."""
+    """Close ``stream``; a command still running (its output no longer wanted) is stopped."""
     if isinstance(stream, Pipe):
-        try:
-            stream.stream.close()
-            stream.proc.wait(stream.timeout)
-        except subprocess.TimeoutExpired:
+        stream.stream.close()
+        if stream.proc.poll() is None:
             stream.proc.kill()
-            stream.proc.wait()
+        stream.proc.wait()
     else:
         stream.close()
 
 
-def _stream_failure(stream: Any) -> Optional[str]:
-    """Why a pipe's command failed (its exit status and curl's own message), None if it did not."""
+def _stream_failure(stream: Any, wait_s: Optional[float] = None) -> Optional[str]:
+    """Why a pipe's command failed (its exit status and curl's own message), None if it did not
+    or is still running after ``wait_s`` (default: the stream's timeout)."""
     if not isinstance(stream, Pipe):
         return None
     try:
-        status = stream.proc.wait(stream.timeout)
+        status = stream.proc.wait(stream.timeout if wait_s is None else wait_s)
     except subprocess.TimeoutExpired:
-        stream.proc.kill()
-        return f"the command did not end within {stream.timeout:g} s"
+        return None if wait_s is not None else f"the command did not end within {stream.timeout:g} s"
     if status in stream.ignore_status:
         return None
     said = ""
@@ -385,7 +383,7 @@ def iter_shard_samples(url: str, expected: Optional[int] = None,
     except ShardError:
         raise
     except Exception as error:  # tarfile, the pipe and group_by_keys raise many types
-        failure = _stream_failure(stream)
+        failure = _stream_failure(stream, wait_s=2.0)  # a command that ended the stream early says why
         message = failure or (error.args[0] if error.args else type(error).__name__)
         raise ShardError(f"corrupt or unreadable shard {url}: {message}") from error
     finally:
