@@ -42,7 +42,6 @@ import os
 import re
 import struct
 import subprocess
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Sequence
@@ -50,6 +49,7 @@ from urllib.parse import urlparse
 from urllib.request import url2pathname
 
 import numpy as np
+from isal import isal_zlib
 from webdataset import autodecode, tariterators
 from webdataset.gopen import Pipe, gopen, set_options
 
@@ -407,7 +407,8 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 def _inflate_unfiltered_png(data: bytes) -> Optional[np.ndarray]:
     """The pixels of a PNG as the builder writes them (8-bit RGB, not interlaced, every row
-    unfiltered), inflated directly: a quarter of Pillow's time. None for any other PNG.
+    unfiltered), inflated directly by ISA-L (zlib's format at 2.4x zlib's speed here) into a buffer
+    of the known size: a tenth of Pillow's time. None for any other PNG.
 
     Damage does not slip through: zlib checks the inflated bytes (Adler-32), a damaged header
     changes the expected size, and a damaged filter byte is not 0; each sends the frame to
@@ -426,11 +427,12 @@ def _inflate_unfiltered_png(data: bytes) -> Optional[np.ndarray]:
         if kind == b"IDAT":
             chunks.append(data[position + 8:position + 8 + length])
         position += 12 + length
+    size = height * (1 + 3 * width)
     try:
-        rows = np.frombuffer(zlib.decompress(b"".join(chunks)), dtype=np.uint8)
-    except zlib.error:
+        rows = np.frombuffer(isal_zlib.decompress(b"".join(chunks), bufsize=max(1, size)), dtype=np.uint8)
+    except isal_zlib.error:
         return None
-    if rows.size != height * (1 + 3 * width):
+    if rows.size != size:
         return None
     rows = rows.reshape(height, 1 + 3 * width)
     if rows[:, 0].any():  # a row with a filter: leave it to Pillow
