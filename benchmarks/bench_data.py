@@ -148,14 +148,16 @@ def reader_lines(result: Dict[str, Any], command: str) -> List[str]:
         f"New / old: {ratio:.2f}x wall, {ratio_cpu:.2f}x per CPU-second.",
         f"SHA-256 of the local shards: {result['sha_mib_per_s']:.0f} MiB/s, {result['sha_ms_per_sample']:.2f} ms "
         f"per sample, {100 * result['sha_ms_per_sample'] * m['new']['per_cpu_s'] / 1000:.0f}% of the new loader's "
-        "CPU time per sample, paid once per shard per process (loader workers share the flag): in the first "
-        f"epoch only (this run reads each of its {result['dataset_samples']} samples several times; the rows "
-        "with and without the check differ by about that much plus the machine's noise).",
+        "CPU time per sample, paid once per shard per process (loader workers share the flag), so in the first "
+        f"epoch only: this run reads each of its {result['dataset_samples']} samples several times, and the gap "
+        "between the rows with and without the check is mostly this machine's run-to-run noise.",
         "",
         "Where the time goes (`python -m cProfile` of one shard): webdataset reads members with `tarfile`'s",
-        "stream mode, about 30 us of Python per member header (parse, checksum) where the deleted ustar reader",
-        f"spent 7 us; a sample has {VIEWS + 5} members, about 1.1 ms per sample, which decoding (the same fast",
-        "PNG path, now a webdataset `Decoder` handler) does not win back.",
+        "stream mode, about 30 us of Python per member (header parse and checksum, data in 10 KiB reads) where",
+        f"the deleted ustar reader spent 7 us; a sample has {VIEWS + 5} members, about 1.1 ms more per sample.",
+        "The fast PNG path, now a webdataset `Decoder` handler, inflates with ISA-L instead of zlib (42 instead",
+        "of 101 us of CPU per 224^2 frame), about 0.5 ms less per training sample (8 frames decoded) and 2 ms",
+        "less per evaluation sample (36): not enough to bring the training loader to the old reader's rate.",
     ]
 
 
