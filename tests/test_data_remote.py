@@ -204,3 +204,23 @@ def test_two_process_ddp_fit_and_test_from_http(served: Path, tmp_path: Path) ->
     metrics = json.loads(next(tmp_path.rglob("test_metrics.json")).read_text())
     assert 0.0 <= metrics["acc_cmd"] <= 1.0
     assert any(path.endswith(".tar") and "/train-" in path for path in requested)  # read over HTTP
+
+
+def test_a_failing_pipe_command_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ShardError, match=rf"cannot read pipe:cat {tmp_path}/none/manifest.json: "
+                                         r"the command exited with status 1"):
+        datamodule(f"pipe:cat {tmp_path}/none").test_dataloader()
+
+
+def test_a_damaged_remote_shard_is_named_at_once(served: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "damaged"
+    shutil.copytree(served / "shards", copy / "shards")
+    victim = sorted((copy / "shards").glob("test-*.tar"))[0]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 3:] = bytes(len(data) - len(data) // 3)  # zeros from a third on: the tar ends there
+    victim.write_bytes(bytes(data))
+    with serve(copy) as (url, _):
+        started = time.perf_counter()
+        with pytest.raises(ShardError, match=rf"{url}/shards/{victim.name}"):
+            ids_of(datamodule(f"{url}/shards").test_dataloader())
+        assert time.perf_counter() - started < 10  # curl is stopped, not waited for
