@@ -3,9 +3,9 @@
 Where the shards are (``data.root``, see :func:`shard_location`): a local folder, a ``file:``
 URL, an ``http(s)://`` URL or a ``pipe:`` command, each either a base (``NAME.tar`` and
 ``manifest.json`` are appended to it) or a brace pattern naming shards
-(``https://host/shards/train-{000000..000099}.tar``, the manifest beside them). Each shard is
-opened like webdataset's ``gopen`` opens it, except that HTTP goes through ``curl`` with bounded
-timeouts (a stalled or dead server is an error naming the URL, never a hang), and read by
+(``https://host/shards/train-{000000..000099}.tar``, the manifest beside them). A local shard is
+opened as a file, HTTP goes through ``curl`` with bounded timeouts (a stalled or dead server is an
+error naming the URL, never a hang), anything else through webdataset's ``gopen``; each is read by
 webdataset's tar stages (``tar_file_expander`` -> ``group_by_keys``); members are decoded by a
 webdataset ``Decoder`` whose PNG handler is the project's fast path.
 
@@ -128,6 +128,9 @@ def open_url(url: str, remote: RemoteOptions = RemoteOptions()) -> Any:
         # 141/23: curl stopped by a reader that closed the stream early (a finished epoch)
         return Pipe(command, mode="rb", bufsize=1 << 16, timeout=remote.timeout_s,
                               ignore_status=[141, 23], stderr=subprocess.PIPE)
+    local = _local_path(url)
+    if local is not None:  # a file, whatever webdataset's security setting says of URLs
+        return open(local, "rb")
     stream = gopen(url, "rb")
     set_options(stream, timeout=remote.timeout_s)
     return stream
@@ -169,7 +172,7 @@ def read_url(url: str, remote: RemoteOptions = RemoteOptions()) -> bytes:
     """The whole content of ``url``; raises ShardError naming it."""
     try:
         stream = open_url(url, remote)
-    except OSError as error:
+    except (OSError, ValueError) as error:  # ValueError: a scheme or mode gopen refuses
         raise ShardError(f"cannot open {url}: {error}") from error
     try:
         data = stream.read()
@@ -362,7 +365,7 @@ def iter_shard_samples(url: str, expected: Optional[int] = None,
     count is not ``expected``."""
     try:
         stream = open_url(url, remote)
-    except OSError as error:
+    except (OSError, ValueError) as error:  # ValueError: a scheme or mode gopen refuses
         raise ShardError(f"cannot open shard {url}: {error}") from error
     files = tariterators.tar_file_expander([{"url": url, "stream": stream}], eof_value=None)
     seen: set[str] = set()
