@@ -15,6 +15,7 @@ import importlib
 import sys
 from typing import Dict, List, Optional
 
+from cadrecon.errors import usage_errors
 from cadrecon.logs import log_to_stderr
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
@@ -54,10 +55,20 @@ def build_group_parser(group: str) -> argparse.ArgumentParser:
 
 
 def run_group(group: str, argv: List[str]) -> object:
+    """Run one tool command; returns what its function returns (the Python API: errors raise).
+
+    A command registered with an ``exit_status`` default (a function of its result, e.g.
+    :func:`~cadrecon.errors.batch_exit_status`) exits with that status when it is not 0.
+    """
     options = vars(build_group_parser(group).parse_args(argv))
     options.pop("command", None)
     run = options.pop("run")
-    return run(**options)
+    exit_status = options.pop("exit_status", None)
+    result = run(**options)
+    status = exit_status(result) if exit_status is not None else 0
+    if status:
+        raise SystemExit(status)
+    return result
 
 
 def main(argv: Optional[List[str]] = None) -> None:
@@ -67,25 +78,20 @@ def main(argv: Optional[List[str]] = None) -> None:
         return
     command, rest = argv[0], argv[1:]
     log_to_stderr()
-    if command in LIGHTNING_COMMANDS:
-        from cadrecon.train import run_lightning_cli
-
-        run_lightning_cli(argv)
-        return
-    if command in LEAF_COMMANDS:
-        importlib.import_module(LEAF_COMMANDS[command][0]).main(rest)
-        return
-    if command not in TOOL_GROUPS:
+    if command not in (*LIGHTNING_COMMANDS, *LEAF_COMMANDS, *TOOL_GROUPS):
         print(f"cadrecon: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
-    try:
-        run_group(command, rest)
-    except (ValueError, FileNotFoundError) as error:
-        # what the tool commands raise for a bad option or input, naming it: a usage error,
-        # not a traceback (the Python API, run_group, still raises)
-        print(f"cadrecon {command}: error: {error}", file=sys.stderr)
-        raise SystemExit(2) from error
+    # one error policy for every command (cadrecon.errors): a bad input or path is a usage
+    # error naming it, exit 2, no traceback
+    with usage_errors(f"cadrecon {command}"):
+        if command in LIGHTNING_COMMANDS:
+            from cadrecon.train import run_lightning_cli
 
+            run_lightning_cli(argv)
+        elif command in LEAF_COMMANDS:
+            importlib.import_module(LEAF_COMMANDS[command][0]).main(rest)
+        else:
+            run_group(command, rest)
 
 if __name__ == "__main__":
     main()

@@ -23,7 +23,8 @@ from test_reconstruct_views import write_video
 from cadrecon.reconstruct import ReconstructError
 from cadrecon.reconstruct.checkpoint import load_model
 from cadrecon.reconstruct.outputs import build_solid_files, describe_program
-from cadrecon.reconstruct.pipeline import EXIT_BAD_INPUT, EXIT_NO_VALID_SOLID, main, reconstruct
+from cadrecon.errors import EXIT_USAGE
+from cadrecon.reconstruct.pipeline import EXIT_NO_VALID_SOLID, main, reconstruct
 
 FRAME_SIZE = 112
 HELD_OUT = "00000172"  # NewBody, Join and Cut extrusions; never seen by the test model
@@ -310,7 +311,7 @@ def test_bad_inputs_fail_clearly(tiny_checkpoint, held_out, tmp_path, capsys):
             reconstruct(ckpt, str(tmp_path / "out"), **options)
     with pytest.raises(SystemExit) as exit_:
         main(["--ckpt", ckpt, "--images", str(tmp_path / "blank.png"), "-o", str(tmp_path / "out")])
-    assert exit_.value.code == EXIT_BAD_INPUT
+    assert exit_.value.code == EXIT_USAGE
     assert "cadrecon reconstruct: error: image" in capsys.readouterr().err
 
 

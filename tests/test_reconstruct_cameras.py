@@ -231,3 +231,63 @@ def test_training_distance_is_the_trajectorys_for_its_own_field_of_view():
     from cadrecon.reconstruct.cameras import TRAINING_RADIUS
 
     assert training_distance(focal, 224) == pytest.approx(TRAINING_RADIUS * trajectory.distance[0], rel=1e-9)
+
+
+def _colmap_with(tmp_path, camera_line=None, image_values=None):
+    """A one-image COLMAP model whose camera line or image values (QW..TZ CAMERA_ID) are replaced."""
+    K, E = known_cameras(views=1)
+    folder = write_colmap(tmp_path / "colmap", K, E, NAMES[:1])
+    if camera_line is not None:
+        (folder / "cameras.txt").write_text(camera_line + "\n")
+    if image_values is not None:
+        (folder / "images.txt").write_text(f"1 {image_values} {NAMES[0]}\n\n")
+    return folder
+
+
+@pytest.mark.parametrize("camera_line, image_values, message", [
+    (None, "nan 0 0 0 0 0 1 1", r"images.txt:1: expected finite numbers"),
+    (None, "1 0 0 0 0 0 inf 1", r"images.txt:1: expected finite numbers"),
+    (None, "0 0 0 0 0 0 1 1", r"images.txt:1: quaternion .* zero"),
+    (None, "1 0 0 0 0 0 1e300 1", r"images.txt:1: translation .* beyond"),
+    (None, "1 0 0 0 0 0 1 one", r"images.txt:1: expected an integer id, got 'one'"),
+    (f"cam PINHOLE {WIDTH} {HEIGHT} 100 100 80 60", None, r"cameras.txt:1: expected an integer id, got 'cam'"),
+    (f"1 PINHOLE {WIDTH} {HEIGHT} nan 100 80 60", None, r"cameras.txt:1: expected finite numbers"),
+    (f"1 PINHOLE {WIDTH} {HEIGHT} 1e-300 1e-300 80 60", None, r"cameras.txt:1: fx = 1e-300 px .* field of view"),
+    (f"1 PINHOLE inf {HEIGHT} 100 100 80 60", None, r"cameras.txt:1: expected finite numbers"),
+])
+def test_bad_colmap_values_are_clear_errors(tmp_path, camera_line, image_values, message):
+    """Issue #14 case 3: non-finite, zero-quaternion, non-numeric and out-of-range COLMAP values."""
+    with pytest.raises(ReconstructError, match=message):
+        read_camera_file(str(_colmap_with(tmp_path, camera_line, image_values)))
+
+
+def _transforms_frame(**changes):
+    frame = {"file_path": "a.png", "transform_matrix": np.eye(4).tolist(), "fl_x": 100.0, "w": WIDTH, "h": HEIGHT}
+    return {"frames": [{**frame, **changes}]}
+
+
+@pytest.mark.parametrize("content, message", [
+    (_transforms_frame(transform_matrix=np.zeros((4, 4)).tolist()), r"last row must be \[0, 0, 0, 1\]"),
+    (_transforms_frame(fl_x="abc"), r"frames\[0\].fl_x: expected a finite number, got 'abc'"),
+    (_transforms_frame(fl_x=[100]), r"frames\[0\].fl_x: expected a finite number"),
+    (_transforms_frame(fl_x=float("nan")), r"frames\[0\].fl_x: expected a finite number, got nan"),
+    (_transforms_frame(cx=float("inf")), r"frames\[0\].cx: expected a finite number"),
+    (_transforms_frame(fl_x=1e-300), r"fx = 1e-300 px .* field of view"),
+    (_transforms_frame(transform_matrix=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1e300], [0, 0, 0, 1]]),
+     r"translation .* beyond"),
+    ({"camera_angle_x": "wide", "frames": [{"file_path": "a.png", "transform_matrix": np.eye(4).tolist()}]},
+     r"camera_angle_x: expected a finite number, got 'wide'"),
+    ({"format": "cadrecon-cameras/1", "K": [[1e-300, 0, 2], [0, 1e-300, 2], [0, 0, 1]], "width": 4, "height": 4,
+      "frames": [{"index": 0, "camera_from_world": np.eye(3, 4).tolist()}]}, r"K: fx = 1e-300 px"),
+    ({"format": "cadrecon-cameras/1", "K": np.eye(3).tolist(), "width": 4, "height": 4,
+      "frames": [{"index": 0, "camera_from_world": [[1, 0, 0, 1e300], [0, 1, 0, 0], [0, 0, 1, 0]]}]},
+     r"translation .* beyond"),
+])
+def test_bad_camera_values_are_clear_errors(tmp_path, content, message):
+    """Issue #14 case 3: transforms.json and cadrecon JSON values that used to raise a traceback,
+    divide by zero or overflow the normalization."""
+    path = tmp_path / "transforms.json"
+    path.write_text(json.dumps(content))
+    with pytest.raises(ReconstructError, match=message) as error:
+        read_camera_file(str(path))
+    assert str(path) in str(error.value)

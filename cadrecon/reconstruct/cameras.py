@@ -76,6 +76,10 @@ COLMAP_MODELS: Dict[str, Tuple[str, ...]] = {
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
 }
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips the camera's y and z axes
+# What a real camera file can hold; beyond these a value is a unit or export error, and it would
+# overflow the normalization (a camera at 1e300) or divide by ~0 (a focal length of 1e-300).
+MAX_TRANSLATION = 1e6  # |t| in the file's units (a km scene in mm)
+FIELD_OF_VIEW_DEG = (0.1, 170.0)  # horizontal and vertical, from K and the image size
 
 
 @dataclass(frozen=True)
@@ -134,6 +138,19 @@ def _matrix(value: Any, shape: Tuple[int, int], what: str) -> np.ndarray:
     return array
 
 
+def _number(value: Any, what: str) -> float:
+    """A finite number of a JSON field (not a bool, string or list)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ReconstructError(f"{what}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _checked_translation(translation: np.ndarray, what: str) -> None:
+    if np.abs(translation).max() > MAX_TRANSLATION:
+        raise ReconstructError(f"{what}: translation {translation.tolist()} is beyond +-{MAX_TRANSLATION:g}; "
+                               f"give the cameras in a unit where the scene spans less")
+
+
 def _checked_rotation(rotation: np.ndarray, what: str) -> None:
     error = np.abs(rotation @ rotation.T - np.eye(3)).max()
     if error > 1e-3 or np.linalg.det(rotation) < 0:
@@ -141,10 +158,18 @@ def _checked_rotation(rotation: np.ndarray, what: str) -> None:
                                f"det {np.linalg.det(rotation):.3g}); is it camera-to-world, or scaled?")
 
 
-def _checked_intrinsics(K: np.ndarray, what: str) -> np.ndarray:
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-6:
+def _checked_intrinsics(K: np.ndarray, size: Tuple[int, int], what: str) -> np.ndarray:
+    """(3, 3) pixel intrinsics of a ``size`` (width, height) image, finite, with a field of view
+    in :data:`FIELD_OF_VIEW_DEG`."""
+    if not np.isfinite(K).all() or not K[0, 0] > 0 or not K[1, 1] > 0 or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-6:
         raise ReconstructError(f"{what}: not pixel intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with "
-                               f"fx, fy > 0: {K.tolist()}")
+                               f"finite fx, fy > 0: {K.tolist()}")
+    low, high = FIELD_OF_VIEW_DEG
+    for axis, (focal, pixels) in enumerate(zip((K[0, 0], K[1, 1]), size)):
+        fov = math.degrees(2.0 * math.atan(0.5 * pixels / focal))
+        if not low < fov < high:
+            raise ReconstructError(f"{what}: f{'xy'[axis]} = {focal:.6g} px gives a {fov:.4g} degree field of view "
+                                   f"over {pixels} px, outside ({low:g}, {high:g}); is it in pixels of this image?")
     return K
 
 
@@ -192,14 +217,16 @@ def read_our_cameras(path: Path, data: Mapping[str, Any]) -> CameraFile:
             raise ReconstructError(f"{what}: no 'camera_from_world'")
         extrinsics = _matrix(entry["camera_from_world"], (3, 4), f"{what}.camera_from_world")
         _checked_rotation(extrinsics[:, :3], f"{what}.camera_from_world")
+        _checked_translation(extrinsics[:, 3], f"{what}.camera_from_world")
         K = entry.get("K", data.get("K"))
         if K is None:
             raise ReconstructError(f"{what}: no 'K' (per frame or at the top level)")
-        K = _checked_intrinsics(_matrix(K, (3, 3), f"{what}.K"), f"{what}.K")
         width, height = entry.get("width", data.get("width")), entry.get("height", data.get("height"))
         if width is None or height is None:
             raise ReconstructError(f"{what}: no 'width'/'height' (the image size K refers to)")
-        cameras[key] = FrameCamera(extrinsics, K, _size(width, height, what))
+        size = _size(width, height, what)
+        K = _checked_intrinsics(_matrix(K, (3, 3), f"{what}.K"), size, f"{what}.K")
+        cameras[key] = FrameCamera(extrinsics, K, size)
     if len(kinds) > 1:
         raise ReconstructError(f"camera file {path}: frames are named by 'file' in some entries and by 'index' "
                                f"in others; use one")
@@ -215,12 +242,23 @@ def _colmap_lines(path: Path) -> List[str]:
 
 def _numbers(tokens: Sequence[str], what: str) -> List[float]:
     try:
-        return [float(t) for t in tokens]
+        values = [float(t) for t in tokens]
     except ValueError as exc:
         raise ReconstructError(f"{what}: expected numbers, got {' '.join(tokens)!r}") from exc
+    if not all(math.isfinite(v) for v in values):
+        raise ReconstructError(f"{what}: expected finite numbers, got {' '.join(tokens)!r}")
+    return values
 
 
-def _colmap_intrinsics(model: str, params: List[float], what: str) -> Tuple[np.ndarray, Dict[str, float]]:
+def _integer(token: str, what: str) -> int:
+    try:
+        return int(token)
+    except ValueError as exc:
+        raise ReconstructError(f"{what}: expected an integer id, got {token!r}") from exc
+
+
+def _colmap_intrinsics(model: str, params: List[float], size: Tuple[int, int], what: str
+                       ) -> Tuple[np.ndarray, Dict[str, float]]:
     names = COLMAP_MODELS[model]
     values = dict(zip(names, params))
     fx = values.get("fx", values.get("f"))
@@ -228,7 +266,7 @@ def _colmap_intrinsics(model: str, params: List[float], what: str) -> Tuple[np.n
     # COLMAP's first pixel centre is at 0.5, OpenCV's at 0
     K = np.array([[fx, 0.0, values["cx"] - 0.5], [0.0, fy, values["cy"] - 0.5], [0.0, 0.0, 1.0]])
     distortion = {name: value for name, value in values.items() if name not in ("f", "fx", "fy", "cx", "cy")}
-    return _checked_intrinsics(K, what), distortion
+    return _checked_intrinsics(K, size, what), distortion
 
 
 def quaternion_wxyz_to_matrix(q: Sequence[float]) -> np.ndarray:
@@ -264,12 +302,12 @@ def read_colmap(folder: Path) -> CameraFile:
             raise ReconstructError(f"{what}: {model} takes {len(COLMAP_MODELS[model])} parameters "
                                    f"({' '.join(COLMAP_MODELS[model])}), got {len(params)}")
         size = _size(*_numbers(tokens[2:4], what), what)
-        K, distortion = _colmap_intrinsics(model, params, what)
+        K, distortion = _colmap_intrinsics(model, params, size, what)
         if any(abs(v) > 0 for v in distortion.values()):
             log.warning("COLMAP camera %s (%s) has lens distortion %s: ignored; for exact geometry undistort the "
                         "images (colmap image_undistorter) and pass those", tokens[0], model,
                         ", ".join(f"{k}={v:.3g}" for k, v in distortion.items()))
-        intrinsics[int(tokens[0])] = (K, size)
+        intrinsics[_integer(tokens[0], what)] = (K, size)
 
     cameras: Dict[Any, FrameCamera] = {}
     lines = _colmap_lines(images_txt)
@@ -283,12 +321,15 @@ def read_colmap(folder: Path) -> CameraFile:
         tokens = line.split()
         if len(tokens) < 10:
             raise ReconstructError(f"{what}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME")
-        values = _numbers(tokens[1:9], what)
-        camera_id, name = int(values[7]), " ".join(tokens[9:])
+        values = _numbers(tokens[1:8], what)
+        camera_id, name = _integer(tokens[8], what), " ".join(tokens[9:])
         index += 1  # the next line lists the image's 2-D points (possibly empty)
         if camera_id not in intrinsics:
             raise ReconstructError(f"{what}: image {name} uses camera {camera_id}, which {cameras_txt} does not define")
+        if np.linalg.norm(values[0:4]) < 1e-6:
+            raise ReconstructError(f"{what}: quaternion {values[0:4]} is (nearly) zero, not a rotation")
         rotation = quaternion_wxyz_to_matrix(values[0:4])
+        _checked_translation(np.asarray(values[4:7]), what)
         extrinsics = np.concatenate([rotation, np.asarray(values[4:7])[:, None]], axis=1)
         K, size = intrinsics[camera_id]
         cameras[name] = FrameCamera(extrinsics, K, size)
@@ -310,25 +351,32 @@ def read_transforms(path: Path, data: Mapping[str, Any]) -> CameraFile:
             return entry.get(key, data.get(key))
 
         camera_to_world = _matrix(entry["transform_matrix"], (4, 4), f"{what}.transform_matrix")
+        if np.abs(camera_to_world[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
+            raise ReconstructError(f"{what}.transform_matrix: the last row must be [0, 0, 0, 1], got "
+                                   f"{camera_to_world[3].tolist()}")
         _checked_rotation(camera_to_world[:3, :3], f"{what}.transform_matrix")
+        _checked_translation(camera_to_world[:3, 3], f"{what}.transform_matrix")
         extrinsics = np.linalg.inv(camera_to_world @ GL_TO_CV)[:3]
-        if any(value(k) for k in ("k1", "k2", "k3", "k4", "p1", "p2")):
+        if any(value(k) not in (None, 0, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")):
             log.warning("%s: lens distortion ignored; for exact geometry pass undistorted images", what)
         if value("fl_x") is not None:
             if value("w") is None or value("h") is None:
                 raise ReconstructError(f"{what}: 'fl_x' needs the image size 'w' and 'h'")
             width, height = _size(value("w"), value("h"), what)
-            fx = float(value("fl_x"))
-            fy = float(value("fl_y") if value("fl_y") is not None else fx)
-            cx = float(value("cx")) - 0.5 if value("cx") is not None else width / 2.0
-            cy = float(value("cy")) - 0.5 if value("cy") is not None else height / 2.0
-            K = _checked_intrinsics(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), what)
+            fx = _number(value("fl_x"), f"{what}.fl_x")
+            fy = _number(value("fl_y"), f"{what}.fl_y") if value("fl_y") is not None else fx
+            cx = _number(value("cx"), f"{what}.cx") - 0.5 if value("cx") is not None else width / 2.0
+            cy = _number(value("cy"), f"{what}.cy") - 0.5 if value("cy") is not None else height / 2.0
+            K = _checked_intrinsics(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), (width, height), what)
             camera = FrameCamera(extrinsics, K, (width, height))
         elif value("camera_angle_x") is not None:
-            fov_x = float(value("camera_angle_x"))
-            fov_y = None if value("camera_angle_y") is None else float(value("camera_angle_y"))
-            if not all(0.0 < fov < math.pi for fov in (fov_x, fov_y) if fov is not None):
-                raise ReconstructError(f"{what}: camera_angle_x/_y must be in (0, pi) radians")
+            fov_x = _number(value("camera_angle_x"), f"{what}.camera_angle_x")
+            fov_y = None if value("camera_angle_y") is None else _number(value("camera_angle_y"),
+                                                                          f"{what}.camera_angle_y")
+            low, high = np.radians(FIELD_OF_VIEW_DEG)
+            if not all(low < fov < high for fov in (fov_x, fov_y) if fov is not None):
+                raise ReconstructError(f"{what}: camera_angle_x/_y must be in ({low:.4g}, {high:.4g}) radians "
+                                       f"({FIELD_OF_VIEW_DEG[0]:g} to {FIELD_OF_VIEW_DEG[1]:g} degrees)")
             camera = FrameCamera(extrinsics, fov_x=fov_x, fov_y=fov_y)
         else:
             raise ReconstructError(f"{what}: no intrinsics ('fl_x' with 'w'/'h', or 'camera_angle_x')")

@@ -88,6 +88,11 @@ def read_image(path: str, stored_size: Optional[Tuple[int, int]] = None) -> Fram
         with Image.open(path) as opened:
             opened.load()
             stored = opened.copy()
+    except Image.DecompressionBombError as exc:
+        # Pillow's guard against images that decode into gigabytes (Image.MAX_IMAGE_PIXELS);
+        # the model sees a few hundred pixels, so a smaller copy loses nothing
+        raise ReconstructError(f"image {path}: too many pixels to decode safely ({exc}); pass a downscaled copy, "
+                               f"e.g. 4000 px on the long side") from exc
     except (UnidentifiedImageError, OSError, ValueError) as exc:
         raise ReconstructError(f"image {path}: not a readable image ({exc})") from exc
     if stored.width == 0 or stored.height == 0:

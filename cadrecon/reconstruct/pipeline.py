@@ -27,7 +27,8 @@
 Exit status: 0 when the program built into one valid solid; 3 when it did not (``no valid
 solid``: program.json/.npy, the preview and summary.json are written all the same, and
 model.step/.stl when the kernel produced some other shape, flagged ``invalid``); 2 for bad input
-(a :class:`~cadrecon.reconstruct.errors.ReconstructError`, its message naming the file or value).
+or an unusable output folder (checked first; a
+:class:`~cadrecon.reconstruct.errors.ReconstructError` or OSError naming the file or value).
 """
 
 from __future__ import annotations
@@ -44,13 +45,14 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 
+from cadrecon.errors import check_output_dir, strict_json_value, usage_errors
+from cadrecon.logs import log_to_stderr
 from cadrecon.reconstruct.errors import ReconstructError
 from cadrecon.reconstruct.inputs import MAX_FRAMES
 
 log = logging.getLogger("cadrecon.reconstruct")
 
 EXIT_NO_VALID_SOLID = 3
-EXIT_BAD_INPUT = 2
 SUMMARY_FORMAT = "cadrecon-reconstruction/1"
 
 
@@ -190,10 +192,10 @@ def reconstruct(ckpt: str, out: str, images: Optional[Sequence[str]] = None, vid
         raise ReconstructError(f"--max-frames must be a positive integer, got {max_frames!r}")
     if timeout <= 0:
         raise ReconstructError(f"--timeout must be positive, got {timeout!r}")
-    out_dir = Path(out)
+    # the output folder and the inputs first: a wrong path should not wait for the model
+    out_dir = check_output_dir(out)
     timer = _Timer()
     with _collecting_warnings() as warnings:
-        # inputs first: a wrong path should not wait for the model to load
         with timer.stage("read_inputs"):
             frames, frame_cameras, source, camera_source = _frames_and_cameras(images, video, cameras, max_frames)
         with timer.stage("load_checkpoint"):
@@ -231,7 +233,6 @@ def reconstruct(ckpt: str, out: str, images: Optional[Sequence[str]] = None, vid
             program, weights = _predict(model, view_images[chosen], intrinsics[chosen],
                                         None if extrinsics is None else extrinsics[chosen], use_cameras)
 
-        out_dir.mkdir(parents=True, exist_ok=True)
         for stale in ("model.step", "model.stl"):  # from an earlier run into the same folder
             (out_dir / stale).unlink(missing_ok=True)
         np.save(out_dir / "program.npy", program)
@@ -282,7 +283,8 @@ def reconstruct(ckpt: str, out: str, images: Optional[Sequence[str]] = None, vid
             "timings_s": timer.seconds,
         }
         summary["warnings"] = list(warnings.messages)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    # strict JSON: a value that overflowed (a camera scale, a timing) is null, never Infinity
+    (out_dir / "summary.json").write_text(json.dumps(strict_json_value(summary), indent=1, allow_nan=False) + "\n")
     return Reconstruction(out=out_dir, program=program, summary=summary)
 
 
@@ -331,20 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> None:
     """The command line (module doc); exits with 0, 2 or 3."""
     options = vars(build_parser().parse_args(argv))
-    if not log.handlers:  # progress and warnings on stderr; other libraries' logging stays as it is
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("cadrecon reconstruct: %(message)s"))
-        log.addHandler(handler)
-        log.setLevel(logging.INFO)
-    try:
+    log_to_stderr()  # the one handler of cadrecon's loggers: each line printed once
+    with usage_errors("cadrecon reconstruct"):
         result = reconstruct(**options)
-    except ReconstructError as exc:
-        print(f"cadrecon reconstruct: error: {exc}", file=sys.stderr)
-        raise SystemExit(EXIT_BAD_INPUT) from None
     print(format_summary(result))
     if not result.valid:
         raise SystemExit(EXIT_NO_VALID_SOLID)
-
 
 if __name__ == "__main__":
     main()
