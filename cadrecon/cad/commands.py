@@ -2,7 +2,9 @@
 
 Every command takes files and folders, never stops on a bad model, and writes
 ``OUT/report.json`` = ``{id: {"status": ..., "reason": ...}}`` beside its outputs; ``reason`` is
-None exactly when the status is ``ok``.
+None exactly when the status is ``ok``. A rerun into the same folder adds to the report an earlier
+run left there. On the command line, ``vectorize`` and ``build`` exit with 1 when no model is
+``ok`` (:func:`~cadrecon.errors.batch_exit_status`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from cadrecon.cad.deepcad_io import VECTOR_SUFFIXES, deepcad_id, id_file_name, r
 from cadrecon.cad.errors import CadError
 from cadrecon.cad.geometry import ProgramGeom
 from cadrecon.cad.sequence import CADSequence
+from cadrecon.errors import batch_exit_status, check_output_dir, check_output_file
 
 REPORT_NAME = "report.json"
 SYNTH_SUMMARY_NAME = "synth.json"
@@ -67,6 +70,21 @@ def _error_entry(error: Exception) -> Dict[str, object]:
     return _entry("failed", f"{type(error).__name__}: {error}", error=type(error).__name__)
 
 
+def _earlier_report(out: Path) -> Report:
+    """The report.json an earlier run left in ``out`` (empty when there is none): a rerun into
+    the same folder adds to it instead of dropping what that run recorded."""
+    path = out / REPORT_NAME
+    if not path.is_file():
+        return {}
+    try:
+        earlier = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: not the report.json of an earlier run ({error}); move it away") from error
+    if not isinstance(earlier, dict) or not all(isinstance(entry, dict) for entry in earlier.values()):
+        raise ValueError(f"{path}: not the report.json of an earlier run; move it away")
+    return earlier
+
+
 def _write_report(out: Path, report: Report) -> None:
     with open(out / REPORT_NAME, "w") as fp:
         json.dump(report, fp, indent=1, sort_keys=True)
@@ -85,9 +103,9 @@ def vectorize(src: List[str], out: str) -> Report:
     SRC: json files or folders (searched recursively for ``*.json``). Models beyond DeepCAD's
     limits are ``rejected``, unconvertible ones ``failed``; both with their reason in the report.
     """
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_output_dir(out)
     paths = find_sources(src, (".json",))
+    earlier = _earlier_report(out_dir)
     report: Report = {}
     written: Dict[str, str] = {}
     for path in _progress(paths, len(paths), "vectorize"):
@@ -104,7 +122,7 @@ def vectorize(src: List[str], out: str) -> Report:
         np.save(out_dir / f"{name}.npy", vec)
         written[name] = str(path)
         report[data_id] = _entry("ok", rows=len(vec))
-    _write_report(out_dir, report)
+    _write_report(out_dir, {**earlier, **report})
     print(f"vectorize: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
     return report
 
@@ -167,8 +185,7 @@ def build(src: List[str], out: str, format: str = "step,stl,ply", points: int = 
     formats = export_formats(format)
     if points < 0:
         raise ValueError(f"points must be >= 0, got {points}")
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_output_dir(out)
     job = BuildJob(n_points=points, seed=seed, formats=formats, out_dir=str(out_dir), require_valid=False,
                    convert=read_program)
 
@@ -252,8 +269,7 @@ def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int
     if n < 1 or previews < 0:
         raise ValueError(f"need n >= 1 and previews >= 0, got n={n}, previews={previews}")
     config = SynthConfig.preset(preset)
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_output_dir(out)
     report: Report = {}
     programs: List[Tuple[str, np.ndarray]] = []
     for program in _progress(synthesize_many(n, seed, config, workers=workers), n, "synth"):
@@ -287,6 +303,8 @@ def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = Fa
     """
     from cadrecon.cad.stats import format_stats, program_stats, read_vectors
 
+    if json_path:
+        check_output_file(json_path, "--json file")
     columns: List[Tuple[str, Dict[str, object]]] = []
     problems: Dict[str, Dict[str, Optional[str]]] = {}
     groups = [[entry] for entry in src] if per_source else [src]
@@ -301,7 +319,6 @@ def stats(src: List[str], json_path: Optional[str] = None, per_source: bool = Fa
     print(format_stats(columns, markdown=markdown))
     result: Dict[str, object] = {"sets": {name: statistics for name, statistics in columns}, "problems": problems}
     if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         with open(json_path, "w") as fp:
             json.dump(result, fp, indent=1)
     return result
@@ -313,7 +330,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=vectorize.__doc__)
     parser.add_argument("src", nargs="+", help="cad_json files or folders (searched recursively for *.json)")
     parser.add_argument("-o", "--out", required=True, help="output folder")
-    parser.set_defaults(run=vectorize)
+    parser.set_defaults(run=vectorize, exit_status=batch_exit_status)
 
     parser = subparsers.add_parser("build", help="json (unquantized) | npy | h5 -> STEP/STL/PLY solids",
                                    description=build.__doc__)
@@ -327,7 +344,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="sampling seed (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds per model (default: %(default)s)")
-    parser.set_defaults(run=build)
+    parser.set_defaults(run=build, exit_status=batch_exit_status)
 
     parser = subparsers.add_parser("synth", help="synthetic programs -> OUT/<name>.npy (+ report, previews)",
                                    description=synth.__doc__)

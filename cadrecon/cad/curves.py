@@ -19,7 +19,7 @@ import numpy as np
 
 from cadrecon.cad import quantization as Q
 from cadrecon.cad.constants import ARC_IDX, CIRCLE_IDX, LINE_IDX, N_ARGS_EXT, PAD_VAL
-from cadrecon.cad.errors import InvalidVector, MalformedSource, UnsupportedEntity
+from cadrecon.cad.errors import InvalidVector, MalformedSource, UnsupportedEntity, checked_lengths
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, LineGeom
 
 
@@ -39,9 +39,11 @@ def angle_to_x_axis(unit: np.ndarray) -> float:
 
 def _xy(point: dict, what: str) -> np.ndarray:
     try:
-        return np.array([float(point["x"]), float(point["y"])])
+        xy = np.array([float(point["x"]), float(point["y"])])
     except (KeyError, TypeError, ValueError) as exc:
         raise MalformedSource(f"{what}: expected a point with numeric x, y, got {point!r}") from exc
+    checked_lengths(xy, what)
+    return xy
 
 
 def _row(command: int, sketch_args: list) -> np.ndarray:
@@ -114,6 +116,7 @@ class Arc:
             radius, start_angle, end_angle = (float(stat[k]) for k in ("radius", "start_angle", "end_angle"))
         except (TypeError, ValueError) as exc:
             raise MalformedSource(f"Arc3D: non-numeric radius or angle in {stat!r}") from exc
+        checked_lengths((radius, start_angle, end_angle), "Arc3D radius or angle")
         # The mid point is computed once from the JSON angles and then moves with the arc.
         mid_angle = (start_angle + end_angle) / 2
         rotation = np.array([[np.cos(mid_angle), -np.sin(mid_angle)],
@@ -229,6 +232,7 @@ class Circle:
             radius = float(stat["radius"])
         except (TypeError, ValueError) as exc:
             raise MalformedSource(f"Circle3D: non-numeric radius {stat.get('radius')!r}") from exc
+        checked_lengths((radius,), "Circle3D radius")
         return Circle(_xy(stat["center_point"], "Circle3D center_point"), radius)
 
     @property

@@ -79,6 +79,8 @@ def read_cad_json(path: PathLike) -> CADSequence:
         raise MalformedSource(f"cannot read: {exc.strerror}", source=source) from exc
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise MalformedSource(f"not JSON: {exc}", source=source) from exc
+    except RecursionError as exc:  # json's decoder recurses once per nesting level
+        raise MalformedSource("JSON nested too deeply to be a cad_json model", source=source) from exc
     if not isinstance(data, dict):
         raise MalformedSource(f"expected a JSON object, got {type(data).__name__}", source=source)
     return CADSequence.from_dict(data, source=source)
@@ -88,6 +90,8 @@ def read_cad_json(path: PathLike) -> CADSequence:
 def _read_int_dataset(fp: h5py.File, name: str, source: str) -> np.ndarray:
     if name not in fp:
         raise MalformedSource(f"no dataset {name!r} (has {sorted(fp.keys())})", source=source)
+    if not isinstance(fp[name], h5py.Dataset):
+        raise MalformedSource(f"{name!r} is an HDF5 group, expected an int (N, {ROW_WIDTH}) dataset", source=source)
     data = fp[name][()]
     if data.ndim != 2 or data.shape[1] != ROW_WIDTH or data.dtype.kind not in "iu":
         raise MalformedSource(f"dataset {name!r} is {data.dtype} {data.shape}, expected int (N, {ROW_WIDTH})",
@@ -120,7 +124,7 @@ def read_vector_file(path: PathLike) -> np.ndarray:
     if suffix == ".npy":
         try:
             return np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty or truncated file
             raise MalformedSource(f"cannot read as .npy: {exc}", source=str(path)) from exc
     raise MalformedSource(f"unknown program file type {suffix!r} (expected .json, {' or '.join(VECTOR_SUFFIXES)})",
                           source=str(path))

@@ -8,7 +8,13 @@ skips it), ``"failed"`` when it cannot be converted at all.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+import math
+from typing import Any, Iterable, Optional
+
+# Largest magnitude of a length read from a cad_json file (Onshape's metres: 10 km). Beyond it a
+# value is an export glitch: quantization would clip it to the grid's edge ("ok" but wrong), and
+# the kernel can crash on it when the unquantized model is built.
+MAX_JSON_LENGTH = 1e4
 
 
 def _restore(cls: type, state: dict, reason: str) -> "CadError":
@@ -73,3 +79,10 @@ class InvalidVector(CadError):
     def __init__(self, reason: str, row: Optional[int] = None, *, source: Optional[str] = None) -> None:
         super().__init__(reason if row is None else f"row {row}: {reason}", source=source)
         self.row = row
+
+
+def checked_lengths(values: Iterable[float], what: str) -> None:
+    """MalformedSource unless every value is finite and within +-:data:`MAX_JSON_LENGTH`."""
+    for value in values:
+        if not math.isfinite(value) or abs(value) > MAX_JSON_LENGTH:
+            raise MalformedSource(f"{what}: {float(value):.6g} is not a finite length within +-{MAX_JSON_LENGTH:g}")

@@ -11,7 +11,7 @@ import numpy as np
 from cadrecon.cad import quantization as Q
 from cadrecon.cad.constants import (ALL_COMMANDS, EXT_IDX, EXTENT_TYPE, EXTRUDE_OPERATIONS, JOIN, N_ARGS_SKETCH,
                                     NEW_BODY, PAD_VAL, SOL_IDX, TWO_SIDES)
-from cadrecon.cad.errors import InvalidVector, LimitExceeded, MalformedSource, UnsupportedEntity
+from cadrecon.cad.errors import InvalidVector, LimitExceeded, MalformedSource, UnsupportedEntity, checked_lengths
 from cadrecon.cad.geometry import ExtrudeGeom, PlaneGeom
 from cadrecon.cad.plane import CoordSystem
 from cadrecon.cad.sketch import Profile
@@ -26,16 +26,20 @@ _EXT_FIRST_COLUMN = 1 + N_ARGS_SKETCH  # 6
 
 def _xyz(point: dict, what: str) -> np.ndarray:
     try:
-        return np.array([float(point["x"]), float(point["y"]), float(point["z"])])
+        xyz = np.array([float(point["x"]), float(point["y"]), float(point["z"])])
     except (KeyError, TypeError, ValueError) as exc:
         raise MalformedSource(f"{what}: expected a vector with numeric x, y, z, got {point!r}") from exc
+    checked_lengths(xyz, what)
+    return xyz
 
 
 def _distance(extent: dict, what: str) -> float:
     try:
-        return float(extent["distance"]["value"])
+        distance = float(extent["distance"]["value"])
     except (KeyError, TypeError, ValueError) as exc:
         raise MalformedSource(f"{what}: no numeric distance.value") from exc
+    checked_lengths((distance,), f"{what} distance.value")
+    return distance
 
 
 def _entity(entities: dict, entity_id: str, what: str) -> dict:

@@ -144,6 +144,8 @@ def read_vectors(paths: Iterable[PathLike]) -> Tuple[List[np.ndarray], Dict[str,
             vectors.append(read_vector(path))
         except CadError as error:
             problems[str(path)] = {"status": error.status, "reason": error.reason}
+        except Exception as error:  # noqa: BLE001 - one unreadable file never stops the statistics
+            problems[str(path)] = {"status": "failed", "reason": f"{type(error).__name__}: {error}"}
     return vectors, problems
 
 
