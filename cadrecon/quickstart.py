@@ -113,7 +113,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     """Run the five steps; returns the content of ``metrics.json``."""
     from cadrecon.cli import run_group
     from cadrecon.eval.report import Report, Table, write_report
-    from cadrecon.train import run_lightning_cli
+    from cadrecon.train import resume_checkpoint, run_lightning_cli
 
     out = Path(out)
     config_path = Path(config) if config else DEFAULT_CONFIG
@@ -135,11 +135,9 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                  f"--seed_everything={seed}"]
     if max_steps is not None:
         overrides.append(f"--trainer.max_steps={max_steps}")
-    last = train_dir / "checkpoints" / "last.ckpt"
     cli = run_lightning_cli(["-c", str(config_path), *overrides], run=False)
-    if last.is_file():
-        print(f"resuming from {last}", file=sys.stderr)
-    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=str(last) if last.is_file() else None)
+    # an interrupted quickstart continues from its newest loadable checkpoint
+    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=resume_checkpoint(cli.trainer))
 
     checkpoints = cli.trainer.checkpoint_callback
     # the best validated checkpoint; the last one when training stopped before any validation

@@ -3,23 +3,37 @@
 The YAML sections are ``model`` (:class:`~cadrecon.models.module.CadReconModule`), ``data``
 (:class:`~cadrecon.data.datamodule.ShardDataModule`) and ``trainer``; any key can be overridden
 on the command line (``--model.aggregator=mean``), which is how every ablation is expressed.
+
+Checkpoints are written to ``checkpoint.dirpath`` (default ``<trainer.default_root_dir>/checkpoints``)
+and every restore (``--ckpt_path``, the quickstart, the report gallery) reads them with
+``torch.load(weights_only=True)``: tensors and plain containers only, never code. ``fit`` without
+``--ckpt_path`` resumes from the newest loadable checkpoint in that folder, skipping a truncated
+one with a warning; ``--fresh`` starts from step 0 instead (the earlier checkpoints stay, the
+new run's are named ``last-v1.ckpt``, ... by Lightning, and a later rerun resumes from those).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import random
 import sys
-from typing import Any, Dict, List
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 import torch
+from jsonargparse import ActionYesNo
 from lightning.pytorch import Callback
+from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.models.module import CadReconModule
+
+log = logging.getLogger(__name__)
 
 
 class ExactResume(Callback):
@@ -48,8 +62,46 @@ class ExactResume(Callback):
             torch.cuda.set_rng_state_all(state_dict["cuda"])
 
 
+class WeightsOnlyCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint reader with ``weights_only=True`` whatever the caller or torch's
+    default says: a checkpoint that carries a pickled object is refused, its code never runs."""
+
+    def load_checkpoint(self, path, map_location: Optional[Callable] = None, weights_only: Optional[bool] = None
+                        ) -> Dict[str, Any]:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(2, "checkpoint not found", str(path))
+        return torch.load(path, map_location=map_location or "cpu", weights_only=True)
+
+
+def newest_loadable_checkpoint(folder: Path) -> Optional[Path]:
+    """The most recently written ``*.ckpt`` of ``folder`` that loads (weights_only, tensors
+    memory-mapped: cheap); a truncated or unreadable one is skipped with a warning."""
+    candidates = sorted(folder.glob("*.ckpt"), key=lambda p: (p.stat().st_mtime, p.name == "last.ckpt"), reverse=True)
+    for path in candidates:
+        try:
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            if isinstance(checkpoint, dict) and "state_dict" in checkpoint:
+                return path
+            reason = "not a Lightning checkpoint (no 'state_dict')"
+        except Exception as error:  # noqa: BLE001 - torch.load raises anything from EOFError to RuntimeError
+            reason = f"{type(error).__name__}: {str(error).split('. ')[0]}"  # torch adds paragraphs of advice
+        log.warning("not resuming from %s: it does not load (%s); trying an older checkpoint", path, reason)
+    return None
+
+
+def resume_checkpoint(trainer: Trainer) -> Optional[str]:
+    """What ``fit`` resumes from: the newest loadable checkpoint of the run's checkpoint folder."""
+    folder = Path(trainer.checkpoint_callback.dirpath)
+    found = newest_loadable_checkpoint(folder) if folder.is_dir() else None
+    if found is not None:
+        log.info("resuming from %s (pass --fresh to start from step 0)", found)
+    return None if found is None else str(found)
+
+
 class CadReconCLI(LightningCLI):
-    """LightningCLI with the callbacks every run needs, configurable under their own keys."""
+    """LightningCLI with the callbacks every run needs, configurable under their own keys, and
+    the checkpoint policy of the module doc."""
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_lightning_class_args(ExactResume, "exact_resume")
@@ -58,6 +110,25 @@ class CadReconCLI(LightningCLI):
             "checkpoint.monitor": "val/acc_cmd", "checkpoint.mode": "max",
             "checkpoint.filename": "best", "checkpoint.save_last": True,
         })
+        parser.add_argument("--fresh", action=ActionYesNo, default=False,
+                            help="fit: start from step 0 even where the checkpoint folder holds checkpoints "
+                                 "(default: resume from the newest loadable one)")
+
+    def instantiate_trainer(self, **kwargs: Any) -> Trainer:
+        trainer = super().instantiate_trainer(**kwargs)
+        # Every restore goes through the strategy's CheckpointIO: ours loads weights only.
+        trainer.strategy.checkpoint_io = WeightsOnlyCheckpointIO()
+        checkpoints = trainer.checkpoint_callback
+        if checkpoints.dirpath is None:
+            # one folder per run, not one per logger version: a rerun finds what the last run saved
+            checkpoints.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
+        return trainer
+
+    def fit(self, model, ckpt_path: Optional[str] = None, **kwargs: Any) -> None:
+        """``trainer.fit``, resuming by default (module doc)."""
+        if ckpt_path is None and not self.config[self.subcommand].fresh:
+            ckpt_path = resume_checkpoint(self.trainer)
+        self.trainer.fit(model, ckpt_path=ckpt_path, **kwargs)
 
 
 def run_lightning_cli(argv: List[str], run: bool = True) -> CadReconCLI:

@@ -45,6 +45,7 @@ import io
 import json
 import logging
 import os
+import re
 import shutil
 import struct
 import sys
@@ -60,6 +61,7 @@ import numpy as np
 
 from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT, ROW_WIDTH
 from cadrecon.data.sources import SPLITS, ModelRef, ModelSource, shard_key
+from cadrecon.errors import check_output_dir
 
 if TYPE_CHECKING:
     from cadrecon.cad.mesh import Tessellation
@@ -72,6 +74,7 @@ BUILD_RECORD = "build.json"
 RECORDS_DIR = "records"
 TEMP_SUFFIX = ".tmp"
 WRITTEN, REJECTED, FAILED = "written", "rejected", "failed"
+SHARD_NAME = re.compile(rf"({'|'.join(SPLITS)})-\d{{6}}")  # Shard.name
 # Replacing a worker now and then bounds the memory OCCT accumulates over many builds.
 TASKS_PER_WORKER = 500
 # Kept in the fork server so that each worker starts with the kernel, mesher and renderers loaded.
@@ -333,6 +336,45 @@ def _read_json(path: Path) -> Any:
         raise BuildError(f"cannot read {path}: {error}") from error
 
 
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _read_part_manifest(path: Path) -> Dict[str, Any]:
+    """A part manifest whose fields merge_manifests uses, each of its type; BuildError naming
+    ``path`` otherwise. Shard names must be ``<split>-NNNNNN``: they become file names in the
+    part's folder, never a path out of it."""
+    manifest = _read_json(path)
+    part = manifest.get("part") if isinstance(manifest, dict) else None
+    if not isinstance(part, dict):
+        raise BuildError(f"{path} is not a part manifest (no 'part' object)")
+    problems = []
+    if not (_is_count(part.get("index")) and _is_count(part.get("count")) and part["index"] < part["count"]):
+        problems.append(f"'part' must be {{index, count}} with 0 <= index < count, got {part!r}")
+    if not isinstance(manifest.get("build"), dict):
+        problems.append("'build' must be an object")
+    plan = manifest.get("plan")
+    if not isinstance(plan, dict) or not all(split in SPLITS and _is_count(n) for split, n in plan.items()):
+        problems.append(f"'plan' must map splits {list(SPLITS)} to shard counts, got {plan!r}")
+    shards = manifest.get("shards")
+    if not isinstance(shards, dict) or not all(isinstance(n, str) and SHARD_NAME.fullmatch(n) for n in shards):
+        names = list(shards)[:3] if isinstance(shards, dict) else shards
+        problems.append(f"'shards' must be an object keyed by shard names <split>-NNNNNN, got {names!r}")
+    if not isinstance(manifest.get(REJECTED), list) or not all(isinstance(e, dict) for e in manifest[REJECTED]):
+        problems.append(f"'{REJECTED}' must be a list of objects")
+    if problems:
+        raise BuildError(f"{path}: {'; '.join(problems)}")
+    return manifest
+
+
+def _read_shard_record(path: Path) -> Dict[str, Any]:
+    """A shard's record with its size and hash of the right types; BuildError naming ``path``."""
+    record = _read_json(path)
+    if not (isinstance(record, dict) and _is_count(record.get("bytes")) and isinstance(record.get("sha256"), str)):
+        raise BuildError(f"{path}: not a shard record (needs integer 'bytes' and string 'sha256')")
+    return record
+
+
 def file_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as stream:
@@ -459,8 +501,7 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
     """
     from cadrecon.cad.pool import OK, WorkerPool
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out)
     (out / RECORDS_DIR).mkdir(exist_ok=True)
     started, started_cpu = time.perf_counter(), time.process_time()
 
@@ -584,9 +625,7 @@ def merge_manifests(folders: Sequence[str | Path], out: Optional[str | Path] = N
         if not found:
             raise BuildError(f"no part manifest (manifest.part-I.json) in {folder}")
         for path in found:
-            manifest = _read_json(path)
-            if "part" not in manifest:
-                raise BuildError(f"{path} is not a part manifest")
+            manifest = _read_part_manifest(path)
             index = manifest["part"]["index"]
             if index in parts:
                 raise BuildError(f"part {index} twice: {parts[index][0]} and {folder}")
@@ -621,7 +660,7 @@ def merge_manifests(folders: Sequence[str | Path], out: Optional[str | Path] = N
     records = []
     for name, index in sorted(owner.items()):
         folder = parts[index][0]
-        record = _read_json(folder / RECORDS_DIR / f"{name}.json")
+        record = _read_shard_record(folder / RECORDS_DIR / f"{name}.json")
         source = folder / f"{name}.tar"
         if not source.is_file() or source.stat().st_size != record["bytes"]:
             raise BuildError(f"shard {source} missing or not the size its record says ({record['bytes']} bytes)")

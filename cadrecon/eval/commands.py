@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 from cadrecon.cad.constants import N_POINTS_EVAL
+from cadrecon.errors import check_output_file, strict_json_value
 
 
 def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = None, workers: int = 2,
@@ -23,14 +24,15 @@ def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = N
     """
     from cadrecon.eval.deepcad import evaluate_results, format_report
 
+    if output is not None:  # before the work: a mistyped -o must not cost the evaluation
+        check_output_file(output, "-o file")
     report = evaluate_results(results, gt_pc, n_points=points, seed=seed, workers=workers, timeout_s=timeout)
-    text = json.dumps(report, indent=2)
+    text = json.dumps(strict_json_value(report), indent=2, allow_nan=False)
     if output is None:
         print(format_report(report), file=sys.stderr)
         print(text)
     else:
         path = Path(output)
-        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text + "\n")
         print(format_report(report))
         print(f"-> {path}")

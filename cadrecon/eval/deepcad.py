@@ -13,6 +13,7 @@ EOS row is compared up to that row.
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 from pathlib import Path
@@ -21,6 +22,8 @@ from typing import Any, Dict, List, Optional, Union
 import numpy as np
 
 from cadrecon.cad.constants import ALL_COMMANDS, ARG_NAMES, CMD_ARGS_MASK, N_POINTS_EVAL
+
+log = logging.getLogger(__name__)
 
 PathLike = Union[str, Path]
 Report = Dict[str, Any]
@@ -92,6 +95,11 @@ def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *
     for shape_id in ids:
         path = gt_cloud_path(pc_root, shape_id)
         clouds.append(read_point_cloud(path) if path.is_file() else None)
+    missing = [shape_id for shape_id, cloud in zip(ids, clouds) if cloud is None]
+    if missing:  # each counts as invalid by the protocol; all of them missing is a wrong --gt-pc
+        log.warning("%d of %d shapes have no GT point cloud (first: %s) and count as invalid; is %s the root of "
+                    "DeepCAD's pc_cad/<bucket>/<id>.ply layout?", len(missing), len(ids),
+                    gt_cloud_path(pc_root, missing[0]), pc_root)
 
     def bar(stream):
         return tqdm(stream, total=sum(c is not None for c in clouds), desc="chamfer", unit="shape",

@@ -1,0 +1,84 @@
+"""Checkpoints through ``cadrecon fit | test``: a pickled payload is refused on any torch default
+(issue #14 case 2), and a rerun of the same ``fit`` resumes from the newest loadable checkpoint,
+skipping a truncated one (case 7), unless ``--fresh``."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+CLI = [sys.executable, "-m", "cadrecon.cli"]
+
+
+class Payload:
+    """Unpickling this runs code: it creates ``marker``."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+def _fit(shards: Path, run_dir: Path, *extra: str, command: str = "fit", **env: str) -> subprocess.CompletedProcess:
+    argv = [*CLI, command, "-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml"),
+            f"--data.root={shards}", f"--trainer.default_root_dir={run_dir}",
+            f"--trainer.logger.init_args.save_dir={run_dir}", *extra]
+    if command == "fit":
+        argv += ["--trainer.limit_val_batches=0", "--checkpoint.monitor=null", "--checkpoint.every_n_train_steps=1",
+                 "--checkpoint.save_top_k=-1", "--checkpoint.filename={step}"]
+    environment = dict(os.environ, WANDB_MODE="offline", OMP_NUM_THREADS="1", **env)
+    return subprocess.run(argv, env=environment, capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def _step(path: Path) -> int:
+    return torch.load(path, map_location="cpu", weights_only=True)["global_step"]
+
+
+def test_rerun_resumes_from_the_newest_loadable_checkpoint(tiny_shards, tmp_path):
+    checkpoints = tmp_path / "checkpoints"  # the default folder: <default_root_dir>/checkpoints
+    first = _fit(tiny_shards, tmp_path, "--trainer.max_steps=2")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert _step(checkpoints / "last.ckpt") == 2
+    last = checkpoints / "last.ckpt"
+    with open(last, "r+b") as stream:  # as a kill during the save leaves it
+        stream.truncate(last.stat().st_size // 2)
+
+    again = _fit(tiny_shards, tmp_path, "--trainer.max_steps=3")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert f"not resuming from {last}: it does not load" in again.stderr
+    assert f"resuming from {checkpoints / 'step=2.ckpt'}" in again.stderr
+    assert _step(last) == 3
+
+    fresh = _fit(tiny_shards, tmp_path, "--trainer.max_steps=1", "--fresh")
+    assert fresh.returncode == 0, fresh.stderr[-3000:]
+    assert "INFO cadrecon.train: resuming from" not in fresh.stderr, fresh.stderr
+    # the earlier checkpoints stay; Lightning names the new run's last-v1.ckpt
+    assert _step(checkpoints / "last-v1.ckpt") == 1 and _step(last) == 3
+
+
+@pytest.mark.parametrize("command", ["fit", "test"])
+def test_a_checkpoint_with_a_pickled_payload_is_refused(tiny_shards, tmp_path, command):
+    trained = tmp_path / "trained"
+    assert _fit(tiny_shards, trained, "--trainer.max_steps=1").returncode == 0
+    marker = tmp_path / "payload-ran"
+    checkpoint = torch.load(trained / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    checkpoint["callbacks"]["payload"] = Payload(marker)
+    evil = tmp_path / "evil.ckpt"
+    torch.save(checkpoint, evil)
+
+    # TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1: torch.load's default as before torch 2.6 (the old Docker image)
+    result = _fit(tiny_shards, tmp_path / "run", f"--ckpt_path={evil}", command=command,
+                  TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD="1")
+    assert not marker.exists(), "the checkpoint's payload ran"
+    assert result.returncode == 2, result.stderr[-3000:]
+    assert f"cadrecon {command}: error: " in result.stderr and "Traceback" not in result.stderr
