@@ -1,10 +1,11 @@
 # cadrecon on a GPU server (docker-compose.yml runs its services).
 #
-# The base image brings CUDA torch (the package accepts any torch 2.x, so pip keeps it). Mesa and
+# The base image brings CUDA torch, at the package's floor (torch>=2.6, where torch.load defaults to
+# weights_only=True), so pip keeps it. Mesa and
 # glvnd give the EGL loader; with NVIDIA_DRIVER_CAPABILITIES including "graphics" the NVIDIA
 # container toolkit mounts the NVIDIA EGL driver and its glvnd vendor file, so the `egl` renderer
 # runs on the GPU its process's LOCAL_RANK names (Mesa's software EGL device stays as fallback).
-FROM pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime
+FROM pytorch/pytorch:2.6.0-cuda12.4-cudnn9-runtime
 
 ENV DEBIAN_FRONTEND=noninteractive \
     PYTHONUNBUFFERED=1 \

@@ -183,3 +183,17 @@ def test_docker_compose_validates_the_file():
     result = subprocess.run([binary, "-f", str(COMPOSE), "config", "--quiet"], capture_output=True, text=True,
                             timeout=120, cwd=ROOT)
     assert result.returncode == 0, result.stderr
+
+
+def test_every_allowed_torch_and_the_image_load_weights_only_by_default():
+    """Issue #14 case 2: torch.load unpickles code by default before torch 2.6, and the image
+    shipped 2.5.1; the package's floor and the image's torch must both be 2.6 or newer."""
+    import tomllib
+
+    requirements = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    floor = next(re.fullmatch(r"torch>=(\d+)\.(\d+)(?:,.*)?", r.replace(" ", "")) for r in requirements
+                 if r.startswith("torch"))
+    assert floor and tuple(map(int, floor.groups())) >= (2, 6), requirements
+    base = dockerfile_instructions()[0][1]
+    image = re.fullmatch(r"pytorch/pytorch:(\d+)\.(\d+)\.\d+-\S+", base)
+    assert image and tuple(map(int, image.groups())) >= tuple(map(int, floor.groups())), base
