@@ -69,7 +69,8 @@ def test_rerun_resumes_from_the_newest_loadable_checkpoint(tiny_shards, tmp_path
 @pytest.mark.parametrize("command", ["fit", "test"])
 def test_a_checkpoint_with_a_pickled_payload_is_refused(tiny_shards, tmp_path, command):
     trained = tmp_path / "trained"
-    assert _fit(tiny_shards, trained, "--trainer.max_steps=1").returncode == 0
+    assert _fit(tiny_shards, trained, "--trainer.max_steps=1", f"--checkpoint.dirpath={trained / 'checkpoints'}"
+                ).returncode == 0
     marker = tmp_path / "payload-ran"
     checkpoint = torch.load(trained / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     checkpoint["callbacks"]["payload"] = Payload(marker)

@@ -347,7 +347,7 @@ def _read_part_manifest(path: Path) -> Dict[str, Any]:
     manifest = _read_json(path)
     part = manifest.get("part") if isinstance(manifest, dict) else None
     if not isinstance(part, dict):
-        raise BuildError(f"{path} is not a part manifest (no 'part' object)")
+        raise BuildError(f"{path}: not a part manifest (no 'part' object)")
     problems = []
     if not (_is_count(part.get("index")) and _is_count(part.get("count")) and part["index"] < part["count"]):
         problems.append(f"'part' must be {{index, count}} with 0 <= index < count, got {part!r}")
