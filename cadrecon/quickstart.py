@@ -112,6 +112,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6) -> Dict[str, Any]:
     """Run the five steps; returns the content of ``metrics.json``."""
     from cadrecon.cli import run_group
+    from cadrecon.errors import strict_json_value
     from cadrecon.eval.report import Report, Table, write_report
     from cadrecon.train import resume_checkpoint, run_lightning_cli
 
@@ -155,7 +156,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
               "details": {"model": model_metrics, "baseline": baseline,
                           "models": models, "seed": seed, "config": str(config_path),
                           "wall_s": round(time.time() - started, 1)}}
-    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    (out / "metrics.json").write_text(json.dumps(strict_json_value(result), indent=2, allow_nan=False))
     manifest = json.loads((shards / "manifest.json").read_text())
     report = Report(
         title="cadrecon quickstart: synthetic benchmark",

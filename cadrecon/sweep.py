@@ -546,10 +546,9 @@ class LocalRunner:
             _progress(f"{prefix}: checkpoint of {twin.name} (same training config)")
             self._update(step, checkpoint_from=twin.name)
             return Path(_record(twin)["checkpoint"])
+        # an interrupted sweep continues the run where it stopped: fit resumes from the newest
+        # loadable checkpoint of its checkpoint folder by itself (cadrecon.train)
         command = cli_command("fit", "-c", str(paths.fit_config))
-        last = paths.checkpoints / "last.ckpt"
-        if last.is_file():  # an interrupted sweep: continue the run where it stopped
-            command.append(f"--ckpt_path={last}")
         _progress(f"{prefix}: training (log: {paths.fit_log})")
         started = time.time()
         if _run_logged(command, paths.fit_log) != 0:
@@ -611,9 +610,7 @@ def print_commands(plan: SweepPlan) -> List[str]:
         checkpoint = recorded or plan.out / step.source / "checkpoints" / "best.ckpt"
         test = shlex.join(["cadrecon", "test", "-c", str(paths.config), f"--ckpt_path={checkpoint}"])
         if step.trains and not _record(paths).get("fit_done"):
-            fit = ["cadrecon", "fit", "-c", str(paths.fit_config)]
-            last = paths.checkpoints / "last.ckpt"
-            fit += [f"--ckpt_path={last}"] if last.is_file() else []  # continue an interrupted run
+            fit = ["cadrecon", "fit", "-c", str(paths.fit_config)]  # resumes an interrupted run by itself
             lines.append(shlex.join(fit) + " && " + test)
         else:
             lines.append(test)
