@@ -66,20 +66,44 @@ def test_rerun_resumes_from_the_newest_loadable_checkpoint(tiny_shards, tmp_path
     assert _step(checkpoints / "last-v1.ckpt") == 1 and _step(last) == 3
 
 
-@pytest.mark.parametrize("command", ["fit", "test"])
-def test_a_checkpoint_with_a_pickled_payload_is_refused(tiny_shards, tmp_path, command):
-    trained = tmp_path / "trained"
-    assert _fit(tiny_shards, trained, "--trainer.max_steps=1", f"--checkpoint.dirpath={trained / 'checkpoints'}"
-                ).returncode == 0
-    marker = tmp_path / "payload-ran"
+@pytest.fixture(scope="module")
+def evil_checkpoint(tiny_shards, tmp_path_factory) -> tuple[Path, Path]:
+    """A checkpoint of a 1-step run with a payload among its callback states, and the marker file
+    that the payload creates when it is unpickled."""
+    folder = tmp_path_factory.mktemp("evil")
+    trained = folder / "trained"
+    result = _fit(tiny_shards, trained, "--trainer.max_steps=1", f"--checkpoint.dirpath={trained / 'checkpoints'}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    marker = folder / "payload-ran"
     checkpoint = torch.load(trained / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     checkpoint["callbacks"]["payload"] = Payload(marker)
-    evil = tmp_path / "evil.ckpt"
-    torch.save(checkpoint, evil)
+    torch.save(checkpoint, folder / "evil.ckpt")
+    return folder / "evil.ckpt", marker
 
-    # TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1: torch.load's default as before torch 2.6 (the old Docker image)
+
+# TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 gives torch.load the default it had before torch 2.6 (the
+# Docker image's 2.5.1): unpickle anything unless the caller passes weights_only=True.
+@pytest.mark.parametrize("command", ["fit", "test"])
+def test_a_checkpoint_with_a_pickled_payload_is_refused_by_the_cli(tiny_shards, tmp_path, evil_checkpoint, command):
+    evil, marker = evil_checkpoint
     result = _fit(tiny_shards, tmp_path / "run", f"--ckpt_path={evil}", command=command,
                   TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD="1")
     assert not marker.exists(), "the checkpoint's payload ran"
     assert result.returncode == 2, result.stderr[-3000:]
     assert f"cadrecon {command}: error: " in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_restore_through_the_trainer_refuses_a_payload(tiny_shards, tmp_path, evil_checkpoint, monkeypatch):
+    """As the quickstart and the report gallery restore: trainer.test/predict(ckpt_path=...)."""
+    import pickle
+
+    from cadrecon.train import run_lightning_cli
+
+    evil, marker = evil_checkpoint
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    cli = run_lightning_cli(["-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml"),
+                             f"--data.root={tiny_shards}", f"--trainer.default_root_dir={tmp_path}",
+                             "--trainer.logger=false", "--data.num_workers=0"], run=False)
+    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+        cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=str(evil))
+    assert not marker.exists(), "the checkpoint's payload ran"
