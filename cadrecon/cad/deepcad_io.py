@@ -23,9 +23,9 @@ from typing import Dict, Iterator, List, Tuple, Union
 import h5py
 import numpy as np
 
-from cadrecon.cad.constants import EOS_IDX, EOS_VEC, MAX_TOTAL_LEN, ROW_WIDTH
-from cadrecon.cad.errors import LimitExceeded, MalformedSource
-from cadrecon.cad.sequence import CADSequence
+from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, EOS_VEC, MAX_TOTAL_LEN, N_COMMANDS, PAD_VAL, ROW_WIDTH
+from cadrecon.cad.errors import CadError, LimitExceeded, MalformedSource
+from cadrecon.cad.sequence import CADSequence, program_rows
 
 PathLike = Union[str, os.PathLike]
 
@@ -87,6 +87,18 @@ def read_cad_json(path: PathLike) -> CADSequence:
 
 
 # ----------------------------------------------------------------------------- cad_vec
+def _checked_codes(rows: np.ndarray, what: str, source: str) -> np.ndarray:
+    """``rows`` (N, 17) int64, or MalformedSource naming the first row with a command outside
+    0..N_COMMANDS-1 or an argument outside PAD_VAL..ARGS_DIM-1. Unused arguments are checked too:
+    no file written by DeepCAD or cadrecon holds another value, so one is damage, not data."""
+    bad = (rows[:, 0] < 0) | (rows[:, 0] >= N_COMMANDS) | ((rows[:, 1:] < PAD_VAL) | (rows[:, 1:] >= ARGS_DIM)).any(1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise MalformedSource(f"{what} row {row} holds a code out of range (commands 0..{N_COMMANDS - 1}, arguments "
+                              f"{PAD_VAL}..{ARGS_DIM - 1}): {rows[row].tolist()}", source=source)
+    return rows
+
+
 def _read_int_dataset(fp: h5py.File, name: str, source: str) -> np.ndarray:
     if name not in fp:
         raise MalformedSource(f"no dataset {name!r} (has {sorted(fp.keys())})", source=source)
@@ -96,7 +108,7 @@ def _read_int_dataset(fp: h5py.File, name: str, source: str) -> np.ndarray:
     if data.ndim != 2 or data.shape[1] != ROW_WIDTH or data.dtype.kind not in "iu":
         raise MalformedSource(f"dataset {name!r} is {data.dtype} {data.shape}, expected int (N, {ROW_WIDTH})",
                               source=source)
-    return data.astype(np.int64)
+    return _checked_codes(data.astype(np.int64), f"dataset {name!r}", source)
 
 
 def _open_h5(path: PathLike) -> h5py.File:
@@ -123,9 +135,15 @@ def read_vector_file(path: PathLike) -> np.ndarray:
         return read_cad_vec(path)
     if suffix == ".npy":
         try:
-            return np.load(path, allow_pickle=False)
+            array = np.load(path, allow_pickle=False)
         except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty or truncated file
             raise MalformedSource(f"cannot read as .npy: {exc}", source=str(path)) from exc
+        try:
+            rows = program_rows(array)  # InvalidVector for a shape, dtype or value that is no program
+        except CadError as error:
+            error.source = str(path)
+            raise
+        return _checked_codes(rows, "program", str(path))
     raise MalformedSource(f"unknown program file type {suffix!r} (expected .json, {' or '.join(VECTOR_SUFFIXES)})",
                           source=str(path))
 

@@ -152,7 +152,8 @@ def _checked_translation(translation: np.ndarray, what: str) -> None:
 
 
 def _checked_rotation(rotation: np.ndarray, what: str) -> None:
-    error = np.abs(rotation @ rotation.T - np.eye(3)).max()
+    # entries of a rotation are within [-1, 1]: larger ones fail here without overflowing R R^T
+    error = np.abs(rotation @ rotation.T - np.eye(3)).max() if np.abs(rotation).max() <= 2.0 else math.inf
     if error > 1e-3 or np.linalg.det(rotation) < 0:
         raise ReconstructError(f"{what}: the 3x3 part is not a rotation (|R R^T - I| = {error:.2g}, "
                                f"det {np.linalg.det(rotation):.3g}); is it camera-to-world, or scaled?")
@@ -271,7 +272,9 @@ def _colmap_intrinsics(model: str, params: List[float], size: Tuple[int, int], w
 
 def quaternion_wxyz_to_matrix(q: Sequence[float]) -> np.ndarray:
     """A (w, x, y, z) quaternion, normalized here -> its (3, 3) rotation matrix."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.abs(q).max()  # first to order 1: the norm of (1e300, 1e300, 0, 0) would overflow
+    w, x, y, z = q / np.linalg.norm(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
@@ -326,7 +329,7 @@ def read_colmap(folder: Path) -> CameraFile:
         index += 1  # the next line lists the image's 2-D points (possibly empty)
         if camera_id not in intrinsics:
             raise ReconstructError(f"{what}: image {name} uses camera {camera_id}, which {cameras_txt} does not define")
-        if np.linalg.norm(values[0:4]) < 1e-6:
+        if np.abs(values[0:4]).max() < 1e-6:
             raise ReconstructError(f"{what}: quaternion {values[0:4]} is (nearly) zero, not a rotation")
         rotation = quaternion_wxyz_to_matrix(values[0:4])
         _checked_translation(np.asarray(values[4:7]), what)
