@@ -291,3 +291,10 @@ def test_bad_camera_values_are_clear_errors(tmp_path, content, message):
     with pytest.raises(ReconstructError, match=message) as error:
         read_camera_file(str(path))
     assert str(path) in str(error.value)
+
+
+def test_a_deeply_nested_camera_file_is_a_clear_error(tmp_path):
+    path = tmp_path / "cameras.json"
+    path.write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(ReconstructError, match=r"cameras.json: JSON nested too deeply"):
+        read_camera_file(str(path))

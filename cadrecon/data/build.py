@@ -332,7 +332,7 @@ def _write_json(path: Path, value: Any) -> None:
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
+    except (OSError, json.JSONDecodeError, RecursionError) as error:  # RecursionError: nested too deeply
         raise BuildError(f"cannot read {path}: {error}") from error
 
 

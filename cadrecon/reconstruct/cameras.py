@@ -188,6 +188,8 @@ def _read_json(path: Path) -> Any:
         raise ReconstructError(f"camera file {path}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
     except (OSError, UnicodeDecodeError) as exc:
         raise ReconstructError(f"camera file {path}: cannot be read ({exc})") from exc
+    except RecursionError as exc:  # json's decoder recurses once per nesting level
+        raise ReconstructError(f"camera file {path}: JSON nested too deeply to be a camera file") from exc
 
 
 # ------------------------------------------------------------------------------ formats
