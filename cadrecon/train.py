@@ -126,7 +126,8 @@ class CadReconCLI(LightningCLI):
 
     def fit(self, model, ckpt_path: Optional[str] = None, **kwargs: Any) -> None:
         """``trainer.fit``, resuming by default (module doc)."""
-        if ckpt_path is None and not self.config[self.subcommand].fresh:
+        # .get: a subclass that builds its own parser (without --fresh) resumes always
+        if ckpt_path is None and not self.config[self.subcommand].get("fresh", False):
             ckpt_path = resume_checkpoint(self.trainer)
         self.trainer.fit(model, ckpt_path=ckpt_path, **kwargs)
 
