@@ -112,14 +112,14 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6) -> Dict[str, Any]:
     """Run the five steps; returns the content of ``metrics.json``."""
     from cadrecon.cli import run_group
-    from cadrecon.errors import strict_json_value
+    from cadrecon.errors import check_output_dir, strict_json_value
     from cadrecon.eval.report import Report, Table, write_report
     from cadrecon.train import resume_checkpoint, run_lightning_cli
 
-    out = Path(out)
     config_path = Path(config) if config else DEFAULT_CONFIG
     if not config_path.is_file():
         raise FileNotFoundError(f"quickstart config not found: {config_path} (pass --config)")
+    out = check_output_dir(out)
     shards, train_dir = out / "shards", out / "train"
     started = time.time()
 

@@ -53,6 +53,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import yaml
 
+from cadrecon.errors import check_output_dir
 from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json, variant_dirs, write_json
 from cadrecon.eval.tables import TableSpec, TableSpecError
 
@@ -680,7 +681,7 @@ def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: 
     _progress(f"resolving {sum(len(a.variants) for a in loaded)} variants of "
               f"{', '.join(str(a.path) for a in loaded)} at scale {scale}")
     plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only)
-    plan.out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(plan.out, "sweep folder")
     summary = rebuild_summary(plan.out, loaded, scale)  # a report of DIR has the tables while runs go on
     # this sweep again, as a command (what cluster tasks run, and what collects printed runs)
     args = [*(str(a.path.resolve()) for a in loaded), "-o", str(plan.out), "--scale", scale]

@@ -187,3 +187,15 @@ def test_eval_deepcad_warns_when_gt_clouds_are_not_in_deepcads_layout(deepcad_fi
     assert report["invalid_ratio"] == 1.0
     assert any("have no GT point cloud" in r.getMessage() and "pc_cad/<bucket>/<id>.ply" in r.getMessage()
                for r in caplog.records if r.levelname == "WARNING")
+
+
+@pytest.mark.parametrize("argv", [["quickstart", "--out", "FILE"], ["sweep", "ABLATION", "-o", "FILE/sweep"],
+                                  ["cad", "synth", "-n", "1", "-o", "FILE"], ["cad", "stats", "SRC", "--json", "FILE/x"]])
+def test_every_command_checks_its_output_path_first(argv, deepcad_fixtures, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    ablation = sorted((ROOT / "ablations").glob("*.yaml"))[0]
+    source = deepcad_fixtures / "reference" / "vec" / "00000061.npy"
+    argv = [a.replace("FILE", str(tmp_path / "file")).replace("ABLATION", str(ablation)).replace("SRC", str(source))
+            for a in argv]
+    code, err = _exit_code(argv, capsys)
+    assert code == EXIT_USAGE and f"({tmp_path / 'file'})" in err, err
