@@ -9,6 +9,7 @@ that escapes is a bug in cadrecon and keeps its traceback.
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import pickle
@@ -31,7 +32,8 @@ _STAGE_USAGE_ERRORS: Tuple[Tuple[str, str], ...] = (
 def _is_usage_error(error: BaseException) -> bool:
     # ValueError covers the stages' own input errors (CadError, ReconstructError, ...), a JSON
     # decode error and a bad text encoding; OSError an unusable path; UnpicklingError a
-    # checkpoint that torch.load(weights_only=True) refuses.
+    # checkpoint that torch.load(weights_only=True) refuses; RecursionError a reader descending
+    # into absurdly nested input (the readers that can name the file catch it themselves).
     if isinstance(error, (ValueError, OSError, pickle.UnpicklingError, RecursionError)):
         return True
     return any(isinstance(error, getattr(sys.modules[module], name))
@@ -74,18 +76,18 @@ def check_output_dir(path: str | os.PathLike, what: str = "output folder") -> Pa
     """
     folder = Path(path)
     if folder.exists() and not folder.is_dir():
-        raise NotADirectoryError(0, f"{what} is an existing file", str(folder)) from None
+        raise NotADirectoryError(errno.ENOTDIR, f"{what} is an existing file", str(folder))
     for parent in folder.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise NotADirectoryError(0, f"{what} lies under a file", str(parent))
+                raise NotADirectoryError(errno.ENOTDIR, f"{what} lies under a file", str(parent))
             break
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise OSError(error.errno, f"{what} cannot be created: {error.strerror}", str(folder)) from None
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise PermissionError(0, f"{what} is not writable", str(folder))
+        raise PermissionError(errno.EACCES, f"{what} is not writable", str(folder))
     return folder
 
 
@@ -93,10 +95,10 @@ def check_output_file(path: str | os.PathLike, what: str = "output file") -> Pat
     """``path`` as a file that can be written (its folder created); OSError naming it otherwise."""
     file = Path(path)
     if file.is_dir():
-        raise IsADirectoryError(0, f"{what} is an existing folder", str(file))
+        raise IsADirectoryError(errno.EISDIR, f"{what} is an existing folder", str(file))
     check_output_dir(file.parent, f"the folder of the {what}")
     if file.exists() and not os.access(file, os.W_OK):
-        raise PermissionError(0, f"{what} is not writable", str(file))
+        raise PermissionError(errno.EACCES, f"{what} is not writable", str(file))
     return file
 
 
