@@ -199,3 +199,11 @@ def test_every_command_checks_its_output_path_first(argv, deepcad_fixtures, tmp_
             for a in argv]
     code, err = _exit_code(argv, capsys)
     assert code == EXIT_USAGE and f"({tmp_path / 'file'})" in err, err
+
+
+def test_result_files_are_strict_json():
+    from cadrecon.errors import strict_json_value
+
+    value = {"scale": float("inf"), "rows": [1.5, float("nan"), (-float("inf"), 2)], "name": "x", "n": 3}
+    text = json.dumps(strict_json_value(value), allow_nan=False)
+    assert json.loads(text) == {"scale": None, "rows": [1.5, None, [None, 2]], "name": "x", "n": 3}
