@@ -14,15 +14,16 @@ import math
 import os
 import pickle
 import sys
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Tuple
+from typing import Any
 
 EXIT_OK, EXIT_NOTHING_SUCCEEDED, EXIT_USAGE = 0, 1, 2
 
 # Error types of the stages that mean "this input cannot be used", named by module so that this
 # module imports none of them: an error of a module that was never imported cannot occur.
-_STAGE_USAGE_ERRORS: Tuple[Tuple[str, str], ...] = (
+_STAGE_USAGE_ERRORS: tuple[tuple[str, str], ...] = (
     ("cadrecon.data.build", "BuildError"),
     ("cadrecon.data.reading", "ShardError"),
     ("cadrecon.models.backbones.checkpoint", "CheckpointError"),

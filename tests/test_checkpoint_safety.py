@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 
 CLI = [sys.executable, "-m", "cadrecon.cli"]
+CONFIGS = ["-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml")]
 
 
 class Payload:
@@ -30,8 +30,7 @@ class Payload:
 
 
 def _fit(shards: Path, run_dir: Path, *extra: str, command: str = "fit", **env: str) -> subprocess.CompletedProcess:
-    argv = [*CLI, command, "-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml"),
-            f"--data.root={shards}", f"--trainer.default_root_dir={run_dir}",
+    argv = [*CLI, command, *CONFIGS, f"--data.root={shards}", f"--trainer.default_root_dir={run_dir}",
             f"--trainer.logger.init_args.save_dir={run_dir}", *extra]
     if command == "fit":
         argv += ["--trainer.limit_val_batches=0", "--checkpoint.monitor=null", "--checkpoint.every_n_train_steps=1",
@@ -101,8 +100,7 @@ def test_a_restore_through_the_trainer_refuses_a_payload(tiny_shards, tmp_path, 
 
     evil, marker = evil_checkpoint
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
-    cli = run_lightning_cli(["-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml"),
-                             f"--data.root={tiny_shards}", f"--trainer.default_root_dir={tmp_path}",
+    cli = run_lightning_cli([*CONFIGS, f"--data.root={tiny_shards}", f"--trainer.default_root_dir={tmp_path}",
                              "--trainer.logger=false", "--data.num_workers=0"], run=False)
     with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
         cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=str(evil))

@@ -15,9 +15,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import ROOT
 from PIL import Image
 
-from conftest import ROOT
 from cadrecon.cli import main
 from cadrecon.errors import EXIT_NOTHING_SUCCEEDED, EXIT_USAGE
 
@@ -189,8 +189,10 @@ def test_eval_deepcad_warns_when_gt_clouds_are_not_in_deepcads_layout(deepcad_fi
                for r in caplog.records if r.levelname == "WARNING")
 
 
-@pytest.mark.parametrize("argv", [["quickstart", "--out", "FILE"], ["sweep", "ABLATION", "-o", "FILE/sweep"],
-                                  ["cad", "synth", "-n", "1", "-o", "FILE"], ["cad", "stats", "SRC", "--json", "FILE/x"]])
+@pytest.mark.parametrize("argv", [
+    ["quickstart", "--out", "FILE"], ["sweep", "ABLATION", "-o", "FILE/sweep"],
+    ["cad", "synth", "-n", "1", "-o", "FILE"], ["cad", "stats", "SRC", "--json", "FILE/x"],
+])
 def test_every_command_checks_its_output_path_first(argv, deepcad_fixtures, tmp_path, capsys):
     (tmp_path / "file").write_text("")
     ablation = sorted((ROOT / "ablations").glob("*.yaml"))[0]

@@ -11,8 +11,8 @@ import copy
 import json
 import math
 import random
-from pathlib import Path
-from typing import Any, Callable, List
+from collections.abc import Callable
+from typing import Any
 
 import h5py
 import numpy as np
@@ -23,11 +23,11 @@ from cadrecon.cad.errors import MAX_JSON_LENGTH, CadError
 
 N_INPUTS = 200  # per format and test; each test runs in a few seconds
 # Values that break a field: non-finite, out of range, of the wrong type, nested.
-BAD_VALUES: List[Any] = [float("nan"), float("inf"), -float("inf"), 1e200, -1e200, 1e-300, 0, -1, 2 ** 63, "x", "",
+BAD_VALUES: list[Any] = [float("nan"), float("inf"), -float("inf"), 1e200, -1e200, 1e-300, 0, -1, 2 ** 63, "x", "",
                          None, True, [], {}, [1, 2], {"x": 1}, [[[[[]]]]], 0.5, 30000, -30000, 77]
 
 
-def _leaves(node: Any, path: tuple = ()) -> List[tuple]:
+def _leaves(node: Any, path: tuple = ()) -> list[tuple]:
     """Paths of every value (containers too) in a JSON document."""
     found = [path]
     if isinstance(node, dict):
@@ -108,7 +108,8 @@ def _valid_program(vec: np.ndarray) -> None:
     from cadrecon.cad.sequence import CADSequence
 
     assert vec.dtype == np.int64 and vec.shape[1] == 17
-    assert ((vec[:, 1:] >= PAD_VAL) & (vec[:, 1:] < ARGS_DIM)).all() and ((vec[:, 0] >= 0) & (vec[:, 0] < N_COMMANDS)).all()
+    assert ((vec[:, 1:] >= PAD_VAL) & (vec[:, 1:] < ARGS_DIM)).all()
+    assert ((vec[:, 0] >= 0) & (vec[:, 0] < N_COMMANDS)).all()
     CADSequence.from_vector(vec)  # decodes: every used argument in range
 
 
