@@ -14,6 +14,7 @@ import argparse
 import importlib
 import sys
 
+from cadrecon.errors import usage_errors
 from cadrecon.logs import log_to_stderr
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
@@ -56,10 +57,20 @@ def build_group_parser(group: str) -> argparse.ArgumentParser:
 
 
 def run_group(group: str, argv: list[str]) -> object:
+    """Run one tool command; returns what its function returns (the Python API: errors raise).
+
+    A command registered with an ``exit_status`` default (a function of its result, e.g.
+    :func:`~cadrecon.errors.batch_exit_status`) exits with that status when it is not 0.
+    """
     options = vars(build_group_parser(group).parse_args(argv))
     options.pop("command", None)
     run = options.pop("run")
-    return run(**options)
+    exit_status = options.pop("exit_status", None)
+    result = run(**options)
+    status = exit_status(result) if exit_status is not None else 0
+    if status:
+        raise SystemExit(status)
+    return result
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -69,32 +80,20 @@ def main(argv: list[str] | None = None) -> None:
         return
     command, rest = argv[0], argv[1:]
     log_to_stderr()
-    if command in LIGHTNING_COMMANDS:
-        from cadrecon.data.reading import ShardError
-        from cadrecon.train import run_lightning_cli
-
-        try:
-            run_lightning_cli(argv)
-        except ShardError as error:  # unreadable shards or data.root: a usage error naming them
-            # raised in a loader worker, the message carries that worker's traceback: its last line is the error
-            message = str(error).strip().splitlines()[-1].split("ShardError: ", 1)[-1]
-            print(f"cadrecon {command}: error: {message}", file=sys.stderr)
-            raise SystemExit(2) from error
-        return
-    if command in LEAF_COMMANDS:
-        importlib.import_module(LEAF_COMMANDS[command][0]).main(rest)
-        return
-    if command not in TOOL_GROUPS:
+    if command not in (*LIGHTNING_COMMANDS, *LEAF_COMMANDS, *TOOL_GROUPS):
         print(f"cadrecon: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
-    try:
-        run_group(command, rest)
-    except (ValueError, FileNotFoundError) as error:
-        # what the tool commands raise for a bad option or input, naming it: a usage error,
-        # not a traceback (the Python API, run_group, still raises)
-        print(f"cadrecon {command}: error: {error}", file=sys.stderr)
-        raise SystemExit(2) from error
+    # one error policy for every command (cadrecon.errors): a bad input or path is a usage
+    # error naming it, exit 2, no traceback
+    with usage_errors(f"cadrecon {command}"):
+        if command in LIGHTNING_COMMANDS:
+            from cadrecon.train import run_lightning_cli
 
+            run_lightning_cli(argv)
+        elif command in LEAF_COMMANDS:
+            importlib.import_module(LEAF_COMMANDS[command][0]).main(rest)
+        else:
+            run_group(command, rest)
 
 if __name__ == "__main__":
     main()

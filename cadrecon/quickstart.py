@@ -142,13 +142,14 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     """Run the five steps; returns the content of ``metrics.json``. With ``deepcad_json`` (a
     DeepCAD cad_json folder) the same checkpoint and baselines are also scored on those models."""
     from cadrecon.cli import run_group
+    from cadrecon.errors import check_output_dir, strict_json_value
     from cadrecon.eval.report import Report, Table, write_report
-    from cadrecon.train import run_lightning_cli
+    from cadrecon.train import resume_checkpoint, run_lightning_cli
 
-    out = Path(out)
     config_path = Path(config) if config else DEFAULT_CONFIG
     if not config_path.is_file():
         raise FileNotFoundError(f"quickstart config not found: {config_path} (pass --config)")
+    out = check_output_dir(out)
     shards, train_dir = out / "shards", out / "train"
     started = time.time()
 
@@ -165,11 +166,9 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                  f"--seed_everything={seed}"]
     if max_steps is not None:
         overrides.append(f"--trainer.max_steps={max_steps}")
-    last = train_dir / "checkpoints" / "last.ckpt"
     cli = run_lightning_cli(["-c", str(config_path), *overrides], run=False)
-    if last.is_file():
-        print(f"resuming from {last}", file=sys.stderr)
-    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=str(last) if last.is_file() else None)
+    # an interrupted quickstart continues from its newest loadable checkpoint
+    cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=resume_checkpoint(cli.trainer))
 
     checkpoints = cli.trainer.checkpoint_callback
     # the best validated checkpoint; the last one when training stopped before any validation
@@ -208,7 +207,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                             {"VGGT-CAD (quickstart)": real["model"], "Most common training program": real["baseline"],
                              "Nearest training model by its views": real["retrieval"]}, columns=REPORTED))
     result["details"]["wall_s"] = round(time.time() - started, 1)
-    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    (out / "metrics.json").write_text(json.dumps(strict_json_value(result), indent=2, allow_nan=False))
     manifest = json.loads((shards / "manifest.json").read_text())
     report = Report(
         title="cadrecon quickstart: synthetic benchmark",

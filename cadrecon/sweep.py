@@ -57,6 +57,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import yaml
 
+from cadrecon.errors import check_output_dir
 from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json, variant_dirs, write_json
 from cadrecon.eval.tables import TableSpec, TableSpecError
 
@@ -566,10 +567,9 @@ class LocalRunner:
             _progress(f"{prefix}: checkpoint of {twin.name} (same training config)")
             self._update(step, checkpoint_from=twin.name)
             return Path(_record(twin)["checkpoint"])
+        # an interrupted sweep continues the run where it stopped: fit resumes from the newest
+        # loadable checkpoint of its checkpoint folder by itself (cadrecon.train)
         command = [*(SRUN_FIT if self.srun else []), *cli_command("fit", "-c", str(paths.fit_config))]
-        last = paths.checkpoints / "last.ckpt"
-        if last.is_file():  # an interrupted sweep: continue the run where it stopped
-            command.append(f"--ckpt_path={last}")
         _progress(f"{prefix}: training (log: {paths.fit_log})")
         started = time.time()
         if _run_logged(command, paths.fit_log) != 0:
@@ -633,9 +633,7 @@ def print_commands(plan: SweepPlan) -> List[str]:
         checkpoint = recorded or plan.out / step.source / "checkpoints" / "best.ckpt"
         test = shlex.join(["cadrecon", "test", "-c", str(paths.config), f"--ckpt_path={checkpoint}"])
         if step.trains and not _record(paths).get("fit_done"):
-            fit = ["cadrecon", "fit", "-c", str(paths.fit_config)]
-            last = paths.checkpoints / "last.ckpt"
-            fit += [f"--ckpt_path={last}"] if last.is_file() else []  # continue an interrupted run
+            fit = ["cadrecon", "fit", "-c", str(paths.fit_config)]  # resumes an interrupted run by itself
             lines.append(shlex.join(fit) + " && " + test)
         else:
             lines.append(test)
@@ -712,7 +710,7 @@ def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: 
     _progress(f"resolving {sum(len(a.variants) for a in loaded)} variants of "
               f"{', '.join(str(a.path) for a in loaded)} at scale {scale}")
     plan = plan_sweep(loaded, scale, Path(out), [Path(c) for c in config], shards, only, nodes=nodes)
-    plan.out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(plan.out, "sweep folder")
     summary = rebuild_summary(plan.out, loaded, scale)  # a report of DIR has the tables while runs go on
     # this sweep again, as a command (what cluster tasks run, and what collects printed runs)
     args = [*(str(a.path.resolve()) for a in loaded), "-o", str(plan.out), "--scale", scale]

@@ -15,7 +15,7 @@ PACKAGE = Path(cadrecon.__file__).parent
 # shared utilities; ``cli`` reaches the stages above it only through import_module(name) strings.
 STAGES = ("cad", "render", "selection", "data", "metrics", "models", "eval", "reconstruct", "train", "pretrain",
           "sweep", "cli", "quickstart")
-SHARED = ("cadrecon", "registry", "logs")
+SHARED = ("cadrecon", "registry", "logs", "errors")
 # Imports against the order that are known and left for their owners, each with its reason; the
 # test fails when one of them goes away, so that it is removed here too.
 KNOWN_VIOLATIONS = {

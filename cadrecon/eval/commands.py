@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 from cadrecon.cad.constants import N_POINTS_EVAL
+from cadrecon.errors import check_output_dir, check_output_file, strict_json_value
 
 
 def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = None, workers: int = 2,
@@ -26,6 +27,8 @@ def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = N
     """
     from cadrecon.eval.deepcad import evaluate_results, format_report
 
+    if output is not None:  # before the work: a mistyped -o must not cost the evaluation
+        check_output_file(output, "-o file")
     report = evaluate_results(results, gt_pc, n_points=points, seed=seed, workers=workers, timeout_s=timeout,
                               strict=strict)
     _write(report, format_report(report), output)
@@ -35,13 +38,12 @@ def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = N
 def _write(report: Dict[str, Any], summary: str, output: Optional[str]) -> None:
     """The JSON to OUTPUT and the summary to stdout, or without OUTPUT the JSON to stdout and
     the summary to stderr."""
-    text = json.dumps(report, indent=2)
+    text = json.dumps(strict_json_value(report), indent=2, allow_nan=False)
     if output is None:
         print(summary, file=sys.stderr)
         print(text)
         return
     path = Path(output)
-    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text + "\n")
     print(summary)
     print(f"-> {path}")
@@ -62,6 +64,8 @@ def cadrille(results: str, gt_mesh: str, output: Optional[str] = None, workers: 
     """
     from cadrecon.eval.cadrille import evaluate_cadrille, format_report
 
+    if output is not None:
+        check_output_file(output, "-o file")
     report = evaluate_cadrille(results, gt_mesh, n_points=points, seed=seed, workers=workers, timeout_s=timeout,
                                strict=strict)
     _write(report, format_report(report), output)
@@ -73,6 +77,7 @@ def gt_meshes(results: str, output: str) -> list:
     built strictly, merged, in the unit cube exactly as predictions are normalised."""
     from cadrecon.eval.cadrille import write_gt_meshes
 
+    check_output_dir(output, "-o folder")
     failed = write_gt_meshes(results, output)
     print(f"GT meshes -> {output}" + (f"; GT programs that do not build: {', '.join(failed)}" if failed else ""))
     return failed
