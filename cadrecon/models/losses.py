@@ -171,9 +171,7 @@ class DepthLoss(nn.Module):
     reg  = mean |d_hat - d|  (logged; VGGT adds it to the objective too)
     total = conf + reg + gradient_weight * grad
 
-    Depths are in the benchmark's metric units (DeepCAD's normalised frame), not rescaled per
-    scene as VGGT does for real scenes of arbitrary scale: every synthetic scene has the same
-    scale by construction, and a CAD program's sizes are absolute in that frame.
+    Depths come scale-normalised per scene (``pretrain.normalized_scene``), as in VGGT.
     """
 
     def __init__(self, gamma: float = 1.0, alpha: float = 0.2, gradient_weight: float = 1.0, scales: int = 3) -> None:

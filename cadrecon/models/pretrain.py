@@ -1,6 +1,7 @@
 """Geometric pretraining of the backbone with VGGT's own objectives (``cadrecon pretrain``).
 
     images (B,S,3,H,W) ─► aggregator (the VGGT backbone, its own camera tokens: no cameras in)
+    targets: each scene scaled by its mean foreground depth (VGGT's scene normalisation)
         ├─ last layer, camera slot (B,S,2C) ─► camera_head ─► pose encoding (B,S,9), first view = identity
         └─ patch tokens of ``depth_layers`` ─► depth_head ─► depth, confidence (B,S,H,W)
     losses: camera (L1 on T, quaternion, focal: ``losses.CameraLoss``) + depth (VGGT's
@@ -87,10 +88,11 @@ class GeometricPretrainModule(pl.LightningModule):
                              "`cadrecon data build --depth`")
         images = batch["images"]
         out = self(images)
+        depths, extrinsics = normalized_scene(batch["depths"], batch["extrinsics"], batch["view_mask"])
         # cameras relative to the first view, as VGGT trains (the model sees no camera)
-        target = camera_pose_encoding(batch["extrinsics"], batch["intrinsics"], images.shape[-2:], "first_view")
+        target = camera_pose_encoding(extrinsics, batch["intrinsics"], images.shape[-2:], "first_view")
         losses = self.losses(camera_pred=out["camera_pred"], camera_target=target, camera_valid=batch["view_mask"],
-                             depth_pred=out["depth_pred"], depth_conf=out["depth_conf"], depths=batch["depths"],
+                             depth_pred=out["depth_pred"], depth_conf=out["depth_conf"], depths=depths,
                              view_mask=batch["view_mask"])
         return out, losses
 
@@ -134,15 +136,34 @@ class GeometricPretrainModule(pl.LightningModule):
                 if key.split(".", 1)[0] in PRIOR_PARTS}
 
 
+def normalized_scene(depths: Tensor, extrinsics: Tensor, view_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Each scene divided by its mean foreground depth over the real views: depths (B, S, H, W)
+    and the extrinsics' translations (B, S, 3, 4) scaled by 1 / s, s (B,).
+
+    VGGT normalises every training scene by the mean distance of its points to the first camera,
+    because absolute scale cannot be seen in the pixels. Here too: the benchmark's orbit
+    distance follows the focal length and the part's extent (mean depths of 1.0 to 3.0 at the
+    same apparent size), so an unnormalised target asks for a number the views do not hold
+    (measured: depth AbsRel stuck at 0.37 over 1,200 steps, against 0.1-0.15 for a per-scene
+    constant)."""
+    valid = (depths > 0) & view_mask[..., None, None]
+    total = (depths * valid).flatten(1).sum(1)
+    scale = (total / valid.flatten(1).sum(1).clamp(min=1)).clamp(min=1e-6)  # (B,)
+    extrinsics = torch.cat([extrinsics[..., :3], extrinsics[..., 3:] / scale.view(-1, 1, 1, 1)], dim=-1)
+    return depths / scale.view(-1, 1, 1, 1), extrinsics
+
+
 @torch.no_grad()
 def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> Dict[str, Tensor]:
-    """Interpretable validation errors: depth AbsRel over foreground pixels, and for the views
-    after the first, the camera centre's L1 error and the rotation's angle error in degrees."""
-    depths, view_mask = batch["depths"], batch["view_mask"]
+    """Interpretable validation errors in the normalised scene (:func:`normalized_scene`): depth
+    AbsRel over foreground pixels, and for the views after the first, the camera centre's L1
+    error and the rotation's angle error in degrees."""
+    view_mask = batch["view_mask"]
+    depths, extrinsics = normalized_scene(batch["depths"], batch["extrinsics"], view_mask)
     valid = (depths > 0) & view_mask[..., None, None]
     abs_rel = ((out["depth_pred"] - depths).abs() / depths.clamp(min=1e-6))[valid].mean()
     images = batch["images"]
-    target = camera_pose_encoding(batch["extrinsics"], batch["intrinsics"], images.shape[-2:], "first_view")
+    target = camera_pose_encoding(extrinsics, batch["intrinsics"], images.shape[-2:], "first_view")
     pred = out["camera_pred"].float()
     others = view_mask.clone()
     others[:, 0] = False
