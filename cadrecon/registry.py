@@ -7,7 +7,8 @@ signature, so a config only names the entry and overrides what it needs (timm's
 
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, Generic, Iterator, TypeVar
+from collections.abc import Callable, Iterator
+from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
 
@@ -17,10 +18,10 @@ class Registry(Generic[T]):
 
     def __init__(self, family: str) -> None:
         self.family = family
-        self._entries: Dict[str, Callable[..., T]] = {}
+        self._entries: dict[str, Callable[..., T]] = {}
 
     def register(self, name: str | None = None) -> Callable[[Callable[..., T]], Callable[..., T]]:
-        """Decorator: ``@REG.register("name")`` (or the object's own ``__name__``)."""
+        """Decorator: ``@AGGREGATORS.register("name")`` (or the object's own ``__name__``)."""
 
         def add(obj: Callable[..., T]) -> Callable[..., T]:
             key = name or obj.__name__

@@ -1,4 +1,5 @@
-"""Backbones: VGGT state-dict compatibility, the official tiny oracle, checkpoint loading, frame-only variant."""
+"""Backbones: the contract of every registered entry, VGGT state-dict compatibility, the official tiny
+oracle, checkpoint loading, frame-only variant."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cadrecon.models.backbones import build, names
+from cadrecon.models.backbones import BACKBONES, Backbone, build
 from cadrecon.models.backbones.checkpoint import (
     CheckpointDownloadError,
     CheckpointError,
@@ -63,11 +64,93 @@ def oracle(vggt_fixtures: Path) -> tuple[torch.Tensor, list[torch.Tensor], int]:
     return images, output["aggregated_tokens_list"], output["patch_start_idx"]
 
 
+# ---------------------------------------------------------------- the contract of every registered backbone
+
+# Tiny arguments of each entry (a few thousand parameters); a new entry's contract tests need its own.
+TINY = {
+    "vggt": dict(img_size=28, patch_embed="conv", embed_dim=16, depth=3, num_heads=2, num_register_tokens=2,
+                 gradient_checkpointing=False),
+    "frame": dict(img_size=28, patch_embed="conv", embed_dim=16, depth=3, num_heads=2, num_register_tokens=2,
+                  gradient_checkpointing=False),
+}
+
+
+def tiny_backbone(name: str, **overrides) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return build(name, **{**TINY[name], **overrides}).eval()
+
+
+def tiny_images(batch: int = 2, frames: int = 3, height: int = 28, width: int = 42) -> torch.Tensor:
+    return torch.rand(batch, frames, 3, height, width, generator=torch.Generator().manual_seed(1))
+
+
+def test_every_registered_backbone_has_tiny_arguments() -> None:
+    assert set(TINY) == set(BACKBONES.names())
+
+
+@pytest.mark.parametrize("name", BACKBONES.names())
+def test_backbone_meets_the_protocol(name: str) -> None:
+    model = tiny_backbone(name)
+    assert isinstance(model, Backbone)
+    assert model.patch_start_idx >= 1  # slot 0 is the camera's
+    assert model.camera_token.shape[-1] == model.embed_dim
+    assert model.output_dim % model.embed_dim == 0
+
+
+@pytest.mark.parametrize("name", BACKBONES.names())
+def test_backbone_output_shapes_and_patch_grid(name: str) -> None:
+    model = tiny_backbone(name, output_layers=[-1])
+    assert model.patch_grid(28, 42) == (28 // model.patch_size, 42 // model.patch_size)
+    with pytest.raises(ValueError, match="not a multiple of the patch size"):
+        model.patch_grid(28, 40)
+    images = tiny_images()
+    grid_h, grid_w = model.patch_grid(28, 42)
+    with torch.no_grad():
+        outputs, start = model(images)
+    assert start == model.patch_start_idx
+    assert [tuple(o.shape) for o in outputs] == [(2, 3, start + grid_h * grid_w, model.output_dim)]
+
+
+@pytest.mark.parametrize("name", BACKBONES.names())
+def test_backbone_camera_slot(name: str) -> None:
+    """Given camera tokens (B, S, C) replace the learned camera_token, which then gets no gradient
+    (the module freezes it); they reach the output; a wrong shape is named."""
+    model = tiny_backbone(name, output_layers=[-1])
+    images = tiny_images()
+    tokens = torch.randn(2, 3, model.embed_dim, requires_grad=True)
+    (given,), _ = model(images, camera_tokens=tokens)
+    given.square().sum().backward()
+    assert model.camera_token.grad is None and tokens.grad.abs().sum() > 0
+    (own,), _ = model(images)
+    own.square().sum().backward()
+    assert model.camera_token.grad.abs().sum() > 0  # without camera tokens the learned one fills the slot
+    assert not torch.allclose(given, own)
+    with pytest.raises(ValueError, match="camera_tokens"):
+        model(images, camera_tokens=torch.zeros(2, 3, model.embed_dim + 1))
+
+
+@pytest.mark.parametrize("name", BACKBONES.names())
+def test_backbone_output_layers(name: str) -> None:
+    """None returns every layer; a list returns those layers in its order, negative from the end."""
+    every = tiny_backbone(name)
+    chosen = tiny_backbone(name, output_layers=[-1, 0])
+    chosen.load_state_dict(every.state_dict())
+    images = tiny_images()
+    with torch.no_grad():
+        all_layers, _ = every(images)
+        last_and_first, _ = chosen(images)
+    assert len(all_layers) == TINY[name]["depth"]
+    assert len(last_and_first) == 2
+    assert torch.equal(last_and_first[0], all_layers[-1]) and torch.equal(last_and_first[1], all_layers[0])
+    with pytest.raises(ValueError, match="output_layers"):
+        tiny_backbone(name, output_layers=[TINY[name]["depth"]])
+
+
 # ---------------------------------------------------------------- VGGT-1B layout
 
 
 def test_registry_names() -> None:
-    assert {"vggt", "frame"} <= set(names())
+    assert {"vggt", "frame"} <= set(BACKBONES)
     with pytest.raises(KeyError, match="unknown backbone"):
         build("no-such-backbone")
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from cadrecon.models.backbones import REG
+from cadrecon.models.backbones.base import BACKBONES
 from cadrecon.models.backbones.vggt import VGGTBackbone
 
 
-@REG.register("frame")
+@BACKBONES.register("frame")
 def frame_backbone(**kwargs: Any) -> VGGTBackbone:
     """``VGGTBackbone(aa_order=("frame",), **kwargs)``; takes every VGGTBackbone argument except aa_order."""
     if "aa_order" in kwargs:

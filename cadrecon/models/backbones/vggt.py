@@ -13,12 +13,13 @@ Input images are RGB in [0, 1]; the ImageNet normalization happens here.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn
 
-from cadrecon.models.backbones import REG
+from cadrecon.models.backbones.base import BACKBONES
 from cadrecon.models.backbones.block import Block, run_block
 from cadrecon.models.backbones.dinov2 import DINOV2_SIZES, DinoVisionTransformer
 from cadrecon.models.backbones.patch_embed import PatchEmbed
@@ -81,7 +82,7 @@ def _per_frame(token: torch.Tensor, batch: int, frames: int) -> torch.Tensor:
     return torch.cat([first, others], dim=1).reshape(batch * frames, token.shape[2], token.shape[3])
 
 
-@REG.register("vggt")
+@BACKBONES.register("vggt")
 class VGGTBackbone(nn.Module):
     """VGGT's aggregator; the defaults are VGGT-1B's (909M parameters, 24 frame + 24 global blocks).
 
