@@ -148,3 +148,18 @@ def test_html_renders_in_headless_chromium(tmp_path):
     rgb = np.asarray(Image.open(png).convert("RGB")).astype(int)
     coloured = (np.abs(rgb[..., 0] - rgb[..., 2]) > 60).mean()
     assert coloured > 1e-4, "the plot is not drawn"
+
+
+def test_gallery_names_the_run_config_it_cannot_use(tmp_path: Path) -> None:
+    from cadrecon.eval.gallery import predict_gallery
+    from cadrecon.eval.runs import SweepDirError
+
+    config = tmp_path / "config.yaml"
+    with pytest.raises(SweepDirError, match=r"config\.yaml does not exist"):
+        predict_gallery(config, tmp_path / "last.ckpt", 2)
+    config.write_text("model:\n  aggregator: mean\n")  # an override file, not the resolved config
+    with pytest.raises(SweepDirError, match=r"config\.yaml is not a resolved run config: no data, trainer section"):
+        predict_gallery(config, tmp_path / "last.ckpt", 2)
+    config.write_text("model: [unclosed\n")
+    with pytest.raises(SweepDirError, match=r"config\.yaml is not valid YAML"):
+        predict_gallery(config, tmp_path / "last.ckpt", 2)

@@ -16,12 +16,6 @@ PACKAGE = Path(cadrecon.__file__).parent
 STAGES = ("cad", "render", "selection", "data", "metrics", "models", "eval", "reconstruct", "train", "pretrain",
           "sweep", "cli", "quickstart")
 SHARED = ("cadrecon", "registry", "logs")
-# Imports against the order that are known and left for their owners, each with its reason; the
-# test fails when one of them goes away, so that it is removed here too.
-KNOWN_VIOLATIONS = {
-    # The gallery predicts through LightningCLI; it belongs above train (with report_command).
-    ("cadrecon/eval/gallery.py", "train"),
-}
 
 
 def stage_of(module: str) -> str:
@@ -64,9 +58,7 @@ def test_every_module_belongs_to_a_stage_or_is_shared():
 def test_a_module_imports_no_downstream_stage(path: Path):
     own = stage_of(module_name(path))
     allowed = set(SHARED) if own in SHARED else set(STAGES[:STAGES.index(own) + 1]) | set(SHARED)
-    name = path.relative_to(PACKAGE.parent).as_posix()
-    known = {stage for file, stage in KNOWN_VIOLATIONS if file == name}
-    assert imported_stages(path.read_text(), module_name(path)) - allowed == known
+    assert imported_stages(path.read_text(), module_name(path)) - allowed == set()
 
 
 def test_cad_imports_only_cad_and_shared_utilities():

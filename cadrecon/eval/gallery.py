@@ -7,12 +7,14 @@ first view's camera, so a misplaced or mis-sized solid is visible.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Sequence
+from typing import Any
 
 import numpy as np
 
 from cadrecon.eval.report import GalleryItem
+from cadrecon.eval.runs import SweepDirError
 
 THUMBNAIL = 224  # px: the report shows thumbnails; full-size 518 px PNGs would bloat its HTML
 
@@ -26,7 +28,7 @@ def _thumbnail(image: np.ndarray) -> np.ndarray:
     return np.asarray(picture)
 
 
-def gallery_items(batch: Dict[str, Any], programs: Sequence[np.ndarray], view_weights) -> List[GalleryItem]:
+def gallery_items(batch: dict[str, Any], programs: Sequence[np.ndarray], view_weights) -> list[GalleryItem]:
     """Gallery items of one model batch (:mod:`cadrecon.data.batch`) and its decoded programs."""
     from cadrecon.eval.visualize import render_program
 
@@ -53,37 +55,58 @@ def gallery_items(batch: Dict[str, Any], programs: Sequence[np.ndarray], view_we
     return items
 
 
-def predict_gallery(config: str | Path, checkpoint: str | Path, n_items: int) -> List[GalleryItem]:
-    """Predict the first ``n_items`` test samples of a run (its resolved ``config`` and its
-    ``checkpoint``) on one device of this machine and render them."""
-    import torch
-    from lightning.pytorch import Callback
+def _run_sections(config: Path) -> dict[str, dict[str, Any]]:
+    """The ``model``, ``data`` and ``trainer`` sections of a run's resolved config.yaml (every key
+    filled, as the sweep writes it)."""
+    import yaml
 
-    from cadrecon.train import run_lightning_cli
+    try:
+        resolved = yaml.safe_load(Path(config).read_text())
+    except FileNotFoundError:
+        raise SweepDirError(f"{config} does not exist") from None
+    except yaml.YAMLError as error:
+        raise SweepDirError(f"{config} is not valid YAML: {error}") from None
+    sections = resolved if isinstance(resolved, dict) else {}
+    missing = [name for name in ("model", "data", "trainer") if not isinstance(sections.get(name), dict)]
+    if missing:
+        raise SweepDirError(f"{config} is not a resolved run config: no {', '.join(missing)} section")
+    return sections
+
+
+def predict_gallery(config: str | Path, checkpoint: str | Path, n_items: int) -> list[GalleryItem]:
+    """Predict the first ``n_items`` test samples of a run (its resolved ``config`` and its
+    ``checkpoint``) on one device of this machine and render them.
+
+    The model and the shards are built from the config's ``model`` and ``data`` sections, as the
+    run's own LightningCLI built them, and predicted with a plain Trainer.
+    """
+    import torch
+    from lightning.pytorch import Callback, Trainer
+
+    from cadrecon.data.datamodule import ShardDataModule
+    from cadrecon.models.module import CadReconModule
 
     class KeepBatches(Callback):
         def __init__(self) -> None:
-            self.batches: List[tuple[Dict[str, Any], Dict[str, Any]]] = []
+            self.batches: list[tuple[dict[str, Any], dict[str, Any]]] = []
 
         def on_predict_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
             cpu = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             self.batches.append((cpu, outputs))
 
+    sections = _run_sections(Path(config))
+    # every weight comes from the checkpoint: never fetch the pretrained backbone for this
+    model = CadReconModule(**{**sections["model"], "backbone_checkpoint": None})
+    data = ShardDataModule(**{**sections["data"], "batch_size": n_items, "num_workers": 0})
     on_gpu = torch.cuda.is_available()
-    overrides = [
-        "--trainer.devices=1", "--trainer.num_nodes=1", "--trainer.strategy=auto", "--trainer.logger=false",
-        f"--trainer.accelerator={'gpu' if on_gpu else 'cpu'}", "--trainer.enable_progress_bar=false",
-        "--trainer.limit_predict_batches=1", f"--data.batch_size={n_items}", "--data.num_workers=0",
-        # every weight comes from the checkpoint: never fetch the pretrained backbone for this
-        "--model.backbone_checkpoint=null",
-    ]
-    if not on_gpu:
-        overrides.append("--trainer.precision=32-true")  # CPUs run mixed-precision configs slowly or not at all
-    cli = run_lightning_cli(["-c", str(config), *overrides], run=False)
     keep = KeepBatches()
-    cli.trainer.callbacks.append(keep)
-    cli.trainer.predict(cli.model, datamodule=cli.datamodule, ckpt_path=str(checkpoint), return_predictions=False)
-    items: List[GalleryItem] = []
+    trainer = Trainer(
+        accelerator="gpu" if on_gpu else "cpu", devices=1, num_nodes=1, logger=False, callbacks=[keep],
+        enable_progress_bar=False, enable_model_summary=False, limit_predict_batches=1,
+        # CPUs run mixed-precision configs slowly or not at all
+        precision=sections["trainer"].get("precision") if on_gpu else "32-true")
+    trainer.predict(model, datamodule=data, ckpt_path=str(checkpoint), return_predictions=False, weights_only=True)
+    items: list[GalleryItem] = []
     for batch, outputs in keep.batches:
         items += gallery_items(batch, outputs["programs"], outputs["view_weights"])
     return items[:n_items]
