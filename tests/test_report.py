@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
+
 from cadrecon.eval.report import Report, Table, write_report
-from cadrecon.eval.runs import VariantPaths, write_json
 from cadrecon.eval.report_command import report
+from cadrecon.eval.runs import VariantPaths, write_json
 from cadrecon.eval.tables import TableSpec, TableSpecError
 from cadrecon.sweep import load_ablation, rebuild_summary
 

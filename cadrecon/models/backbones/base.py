@@ -19,7 +19,8 @@ from cadrecon.registry import Registry
 
 @runtime_checkable
 class Backbone(Protocol):
-    """The attributes and calls that ``models/module.py`` and ``models/pretrain.py`` use."""
+    """What ``models/module.py`` and ``models/pretrain.py`` use of a backbone, besides its being an
+    ``nn.Module`` (fine-tuning wraps its linear layers, checkpoints load into its state dict)."""
 
     embed_dim: int  # C: the width of the camera slot (and of the camera-condition tokens)
     output_dim: int  # channels of each returned layer (2C for VGGT: frame and global halves)

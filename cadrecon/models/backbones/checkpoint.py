@@ -12,9 +12,9 @@ from __future__ import annotations
 import os
 import re
 from collections import Counter
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping, Union
 
 import torch
 from torch import nn
@@ -27,7 +27,7 @@ _CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt", ".bin", ".safetensors")
 _STATE_DICT_WRAPPERS = ("state_dict", "model")
 _LISTED = 8  # keys named per category in error messages
 
-Source = Union[str, os.PathLike, Mapping[str, torch.Tensor]]
+Source = str | os.PathLike | Mapping[str, torch.Tensor]
 
 
 class CheckpointError(RuntimeError):

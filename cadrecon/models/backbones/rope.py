@@ -21,7 +21,7 @@ class RopeTables(NamedTuple):
     cos: torch.Tensor
     sin: torch.Tensor
 
-    def repeat(self, times: int) -> "RopeTables":
+    def repeat(self, times: int) -> RopeTables:
         """The tables of ``times`` sequences laid end to end (global attention over S frames)."""
         return RopeTables(self.cos.repeat(times, 1), self.sin.repeat(times, 1))
 
