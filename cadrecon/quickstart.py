@@ -121,6 +121,7 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
     from cadrecon.cli import run_group
     from cadrecon.data.datamodule import ShardDataModule
     from cadrecon.eval.retrieval import score_retrieval
+    from cadrecon.models.checkpoint_io import WeightsOnlyCheckpointIO
 
     shards = out / "deepcad_shards"
     run_group("data", ["build", "--source", "deepcad", "--root", str(cad_json), "--views", "36", "--size", "112",
@@ -128,7 +129,8 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
     datamodule = ShardDataModule(**{**cli.datamodule.hparams, "root": str(shards)})
     # its own trainer and folder, so the synthetic test's test_metrics.json stays as it is
     trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-                         enable_model_summary=False, default_root_dir=str(out / "deepcad"))
+                         enable_model_summary=False, default_root_dir=str(out / "deepcad"),
+                         plugins=[WeightsOnlyCheckpointIO()])
     tested = trainer.test(cli.model, datamodule=datamodule, ckpt_path=checkpoint, verbose=False)[0]
     retrieved, _ = score_retrieval(retrieval, datamodule.test_dataloader(), workers, seed, PROTOCOLS)
     return {"model": {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()},

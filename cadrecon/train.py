@@ -28,9 +28,9 @@ from lightning.pytorch import Callback
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
-from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from cadrecon.data.datamodule import ShardDataModule
+from cadrecon.models.checkpoint_io import WeightsOnlyCheckpointIO
 from cadrecon.models.module import CadReconModule
 
 log = logging.getLogger(__name__)
@@ -60,18 +60,6 @@ class ExactResume(Callback):
         torch.set_rng_state(state_dict["torch"])
         if "cuda" in state_dict and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state_dict["cuda"])
-
-
-class WeightsOnlyCheckpointIO(TorchCheckpointIO):
-    """Lightning's checkpoint reader with ``weights_only=True`` whatever the caller or torch's
-    default says: a checkpoint that carries a pickled object is refused, its code never runs."""
-
-    def load_checkpoint(self, path, map_location: Optional[Callable] = None, weights_only: Optional[bool] = None
-                        ) -> Dict[str, Any]:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(2, "checkpoint not found", str(path))
-        return torch.load(path, map_location=map_location or "cpu", weights_only=True)
 
 
 def newest_loadable_checkpoint(folder: Path) -> Optional[Path]:
