@@ -28,7 +28,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -55,7 +54,7 @@ def generate(n: int, folder: Path, preset: str = "default") -> float:
     return time.perf_counter() - start
 
 
-def generation_cpu_ms(n: int) -> Tuple[float, float]:
+def generation_cpu_ms(n: int) -> tuple[float, float]:
     """(CPU ms per accepted program, draws per program) of the first ``n`` programs, in this process."""
     from cadrecon.cad.synth import synthesize_many
 
@@ -64,7 +63,7 @@ def generation_cpu_ms(n: int) -> Tuple[float, float]:
     return (time.process_time() - start) / n * 1e3, draws / n
 
 
-def cpu_ticks() -> Tuple[int, int]:
+def cpu_ticks() -> tuple[int, int]:
     """(all, steal) jiffies of the machine's CPUs so far (``/proc/stat``; (0, 0) elsewhere)."""
     try:
         fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
@@ -73,7 +72,7 @@ def cpu_ticks() -> Tuple[int, int]:
     return sum(fields[:8]), fields[7] if len(fields) > 7 else 0
 
 
-def cli_build(folder: Path, out: Path) -> Dict[str, float]:
+def cli_build(folder: Path, out: Path) -> dict[str, float]:
     """One ``cadrecon cad build`` call: wall and CPU seconds (the call and its workers), and the
     share of the machine's CPU time the hypervisor gave to other guests meanwhile (steal): on a
     shared VM that, not the code, decides how far the wall rate falls below the CPU-bound one."""
@@ -88,7 +87,7 @@ def cli_build(folder: Path, out: Path) -> Dict[str, float]:
     return {"wall_s": wall, "cpu_s": children_cpu_s() - cpu, "programs_with_points": points, "steal": steal}
 
 
-def in_process_build(paths: List[Path]) -> Dict[str, float]:
+def in_process_build(paths: list[Path]) -> dict[str, float]:
     """Build + validate + 2000-point sample per program in this process (``BuildJob``)."""
     from cadrecon.cad.commands import read_program
     from cadrecon.cad.mesh import BuildJob

@@ -34,7 +34,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # measure this working tree, not whichever cadrecon is installed
@@ -79,7 +79,7 @@ print(json.dumps({"samples": samples, "per_s_wall": samples / wall, "per_cpu_s":
 """
 
 
-def loader_in_process(tree: Path, root: Path, workers: int, batches: int, options: Dict[str, Any]) -> Dict[str, float]:
+def loader_in_process(tree: Path, root: Path, workers: int, batches: int, options: dict[str, Any]) -> dict[str, float]:
     done = subprocess.run([sys.executable, "-c", LOADER_PROCESS, str(tree), str(root), str(workers), str(batches),
                            str(SIZE), json.dumps(options)], check=True, capture_output=True, text=True, cwd=tree)
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -97,14 +97,14 @@ def baseline_tree(revision: str, work: Path) -> Path:
     return out
 
 
-def reader_comparison(root: Path, revision: str, work: Path, batches: int, rounds: int) -> Dict[str, Any]:
+def reader_comparison(root: Path, revision: str, work: Path, batches: int, rounds: int) -> dict[str, Any]:
     """Training loader samples/s (0 workers) of the baseline revision and of this tree, alternating
     ``rounds`` times (the median of each); and this tree's with the checksums not verified."""
     import hashlib
     import statistics
 
     baseline = baseline_tree(revision, work)
-    runs: Dict[str, List[Dict[str, float]]] = {"old": [], "new": [], "new, no checksum": []}
+    runs: dict[str, list[dict[str, float]]] = {"old": [], "new": [], "new, no checksum": []}
     for _ in range(rounds):
         runs["old"].append(loader_in_process(baseline, root, 0, batches, {}))
         runs["new"].append(loader_in_process(ROOT, root, 0, batches, {}))
@@ -123,7 +123,7 @@ def reader_comparison(root: Path, revision: str, work: Path, batches: int, round
             "dataset_samples": samples}
 
 
-def reader_lines(result: Dict[str, Any], command: str) -> List[str]:
+def reader_lines(result: dict[str, Any], command: str) -> list[str]:
     m = result["median"]
     ratio = m["new"]["per_s_wall"] / m["old"]["per_s_wall"]
     ratio_cpu = m["new"]["per_cpu_s"] / m["old"]["per_cpu_s"]
@@ -164,7 +164,7 @@ def reader_lines(result: Dict[str, Any], command: str) -> List[str]:
 READER_HEADING = "## Reader: webdataset pipeline vs the hand-written tar reader"
 
 
-def write_reader_section(output: Path, lines: List[str]) -> None:
+def write_reader_section(output: Path, lines: list[str]) -> None:
     """Replace (or append) the reader section of the results file, keeping the rest."""
     text = output.read_text() if output.is_file() else ""
     head, _, tail = text.partition(READER_HEADING)
@@ -173,7 +173,7 @@ def write_reader_section(output: Path, lines: List[str]) -> None:
     output.write_text(kept + ("\n## " + rest if rest else ""))
 
 
-def stage_costs(n: int) -> Dict[str, float]:
+def stage_costs(n: int) -> dict[str, float]:
     """CPU ms per model of each stage of the builder's per-model job, in this process."""
     from cadrecon.cad.kernel import build_solid
     from cadrecon.cad.mesh import PROTOCOL_TESSELLATION, sample_surface, tessellate
@@ -184,7 +184,7 @@ def stage_costs(n: int) -> Dict[str, float]:
     source = SynthSource(n, seed=1)
     refs, _ = source.models()
     renderer = process_renderer("egl")
-    totals: Dict[str, float] = {}
+    totals: dict[str, float] = {}
 
     def lap(stage: str, started: float) -> float:
         now = time.process_time()
@@ -210,7 +210,7 @@ def stage_costs(n: int) -> Dict[str, float]:
     return {stage: 1000.0 * seconds / n for stage, seconds in totals.items()}
 
 
-def run_build(arguments: List[str], out: Path, reuse: bool) -> Dict[str, Any]:
+def run_build(arguments: list[str], out: Path, reuse: bool) -> dict[str, Any]:
     """One ``cadrecon data build`` in a fresh process; its manifest plus wall time and size.
 
     ``reuse`` keeps a finished build of the same command in ``out`` (its recorded wall time).
@@ -238,12 +238,12 @@ def run_build(arguments: List[str], out: Path, reuse: bool) -> Dict[str, Any]:
             "parent_cpu_per_model": run["parent_cpu_s"] / processed}
 
 
-def idle_rate(result: Dict[str, Any], cores: int, workers: int) -> float:
+def idle_rate(result: dict[str, Any], cores: int, workers: int) -> float:
     per_model = result["worker_cpu_per_model"] + result["parent_cpu_per_model"]
     return min(cores / per_model, workers / result["worker_cpu_per_model"])
 
 
-def loader_rates(root: Path, workers: int, batches: int) -> Dict[str, float]:
+def loader_rates(root: Path, workers: int, batches: int) -> dict[str, float]:
     from torch.utils.data import DataLoader
 
     from cadrecon.data.datamodule import ShardDataModule
@@ -260,7 +260,7 @@ def loader_rates(root: Path, workers: int, batches: int) -> Dict[str, float]:
     return {"samples": samples, "per_s_wall": samples / wall, "per_cpu_s": samples / used}
 
 
-def eval_rates(root: Path, policy: str) -> Dict[str, float]:
+def eval_rates(root: Path, policy: str) -> dict[str, float]:
     from cadrecon.data.datamodule import ShardDataModule
 
     dm = ShardDataModule(str(root), batch_size=8, num_workers=0, image_size=SIZE, eval_views=8, selection=policy)

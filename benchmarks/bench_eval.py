@@ -306,8 +306,13 @@ def cadrille_agreement(evaluate_py: Path) -> list[str]:
 
 def accuracy_speed(n_shapes: int) -> str:
     from cadrecon.cad.deepcad_io import iter_results
-    from cadrecon.metrics.accuracy import (CommandAccuracy, CommandBreakdown, ParameterAccuracy,
-                                           PrimitiveAccuracy, pad_programs)
+    from cadrecon.metrics.accuracy import (
+        CommandAccuracy,
+        CommandBreakdown,
+        ParameterAccuracy,
+        PrimitiveAccuracy,
+        pad_programs,
+    )
 
     _, outs, gts = zip(*iter_results(FIXTURES / "eval" / "noisy"))
     preds = pad_programs([outs[i % len(outs)] for i in range(n_shapes)], length=60)

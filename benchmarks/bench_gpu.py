@@ -29,7 +29,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any
 
 import numpy as np
 import torch
@@ -51,7 +51,7 @@ SHRUNK_MODEL = {
 }
 
 
-def model_kwargs(config: Dict[str, Any], checkpoint: str | None, shrink: bool) -> Dict[str, Any]:
+def model_kwargs(config: dict[str, Any], checkpoint: str | None, shrink: bool) -> dict[str, Any]:
     """The config's model arguments; the backbone checkpoint only if given (else random weights)."""
     kwargs = copy.deepcopy(config["model"])
     kwargs["backbone_checkpoint"] = checkpoint
@@ -62,7 +62,7 @@ def model_kwargs(config: Dict[str, Any], checkpoint: str | None, shrink: bool) -
     return kwargs
 
 
-def synthetic_batch(batch_size: int, views: int, size: int) -> Dict[str, Any]:
+def synthetic_batch(batch_size: int, views: int, size: int) -> dict[str, Any]:
     """A loader batch (cadrecon.data.batch's contract, uint8 images): random views, a circle
     extruded as every program."""
     from cadrecon.cad.constants import CIRCLE_IDX, EOS_IDX, EXT_IDX, N_POINTS_GT, PAD_VAL, SOL_IDX
@@ -103,7 +103,7 @@ def sync() -> None:
         torch.cuda.synchronize()
 
 
-def measure(args: argparse.Namespace) -> Dict[str, Any]:
+def measure(args: argparse.Namespace) -> dict[str, Any]:
     import lightning.pytorch as pl
     from torch.utils.data import DataLoader, IterableDataset
     from torch.utils.flop_counter import FlopCounterMode
@@ -135,7 +135,7 @@ def measure(args: argparse.Namespace) -> Dict[str, Any]:
 
     class StepTimes(pl.Callback):
         def __init__(self) -> None:
-            self.times: List[float] = []
+            self.times: list[float] = []
             self._started = 0.0
 
         def on_train_batch_start(self, trainer, module, *_):
@@ -191,7 +191,7 @@ def measure(args: argparse.Namespace) -> Dict[str, Any]:
             "steps": args.steps, "warmup": args.warmup}
 
 
-def report(result: Dict[str, Any], args: argparse.Namespace) -> List[str]:
+def report(result: dict[str, Any], args: argparse.Namespace) -> list[str]:
     r = result
     scale = "shrunk (--shrink: tiny model, 28 px)" if args.shrink else f"{Path(args.config).name} as configured"
     lines = [
@@ -206,11 +206,11 @@ def report(result: Dict[str, Any], args: argparse.Namespace) -> List[str]:
         "|---|---|",
         f"| training step (forward, backward, optimizer) | {1000 * r['step_s']:.1f} ms |",
         f"| samples/s | {r['samples_per_s']:.2f} |",
-        f"| peak GPU memory | {'%.1f GiB' % r['peak_memory_gib'] if r['peak_memory_gib'] is not None else 'n/a (CPU)'} |",
+        f"| peak GPU memory | {'{:.1f} GiB'.format(r['peak_memory_gib']) if r['peak_memory_gib'] is not None else 'n/a (CPU)'} |",
         f"| forward FLOPs per sample (counted) | {r['forward_tflop_per_sample']:.4g} TFLOP "
         f"(paper: {PAPER_FORWARD_TFLOP} at 8 x 518^2) |",
         f"| step time / forward-FLOP floor at {r['peak_tflops'] or '?'} TFLOP/s | "
-        f"{'%.1fx' % r['floor_ratio'] if r['floor_ratio'] else 'n/a (no peak given)'} |",
+        f"{'{:.1f}x'.format(r['floor_ratio']) if r['floor_ratio'] else 'n/a (no peak given)'} |",
         *[f"| backbone (VGGT aggregator) forward, 1 sample of {n} views | {ms:.1f} ms |"
           for n, ms in r["aggregator_ms"].items()],
     ]

@@ -40,7 +40,6 @@ import tempfile
 import time
 from functools import partial
 from pathlib import Path
-from typing import Dict, List
 
 import numpy as np
 
@@ -52,7 +51,7 @@ N_POINTS = 2000
 START_METHODS = ("fork", "forkserver", "spawn")  # fork is WorkerPool's default in a process like the CLI
 
 
-def fixture_sources() -> List[Path]:
+def fixture_sources() -> list[Path]:
     from cadrecon.cad.commands import read_program
     from cadrecon.cad.errors import CadError
 
@@ -96,13 +95,13 @@ def deepcad_points(shape, n: int, folder: str) -> np.ndarray:
     return points
 
 
-def phases(sources: List[Path]) -> Dict[str, float]:
+def phases(sources: list[Path]) -> dict[str, float]:
     """Median ms per program of each phase, in this process (CPU time)."""
     from cadrecon.cad.commands import read_program
     from cadrecon.cad.kernel import build_solid, is_valid
     from cadrecon.cad.mesh import sample_surface, tessellate
 
-    times: Dict[str, List[float]] = {k: [] for k in ("geometry", "build", "final_check", "tessellate", "sample",
+    times: dict[str, list[float]] = {k: [] for k in ("geometry", "build", "final_check", "tessellate", "sample",
                                                      "deepcad_stl_and_sample")}
     with tempfile.TemporaryDirectory() as scratch:
         for path in sources:
@@ -133,7 +132,7 @@ def cpu_seconds() -> float:
     return times.user + times.system + times.children_user + times.children_system
 
 
-def pool_run(folder: str, start_method: str, n: int) -> Dict[str, float]:
+def pool_run(folder: str, start_method: str, n: int) -> dict[str, float]:
     """In a fresh interpreter: 2 workers over the first ``n`` .npy in ``folder``; and 6 worker replacements.
 
     CPU seconds cover the workers only with fork (forkserver/spawn workers are not our children)."""
@@ -160,7 +159,7 @@ def pool_run(folder: str, start_method: str, n: int) -> Dict[str, float]:
             "programs_per_s": len(tasks) / total, "replacement_ms": 1e3 * replace_s}
 
 
-def in_fresh_interpreter(folder: Path, start_method: str, n: int) -> Dict[str, float]:
+def in_fresh_interpreter(folder: Path, start_method: str, n: int) -> dict[str, float]:
     run = subprocess.run([sys.executable, __file__, "--pool-run", str(folder), start_method, str(n)],
                          capture_output=True, text=True)
     if run.returncode != 0:
@@ -168,7 +167,7 @@ def in_fresh_interpreter(folder: Path, start_method: str, n: int) -> Dict[str, f
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
-def cli_run(folder: Path, formats: str) -> Dict[str, float]:
+def cli_run(folder: Path, formats: str) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as out:
         start, cpu = time.perf_counter(), cpu_seconds()
         subprocess.run([sys.executable, "-m", "cadrecon.cli", "cad", "build", str(folder), "-o", out,
@@ -180,7 +179,7 @@ def cli_run(folder: Path, formats: str) -> Dict[str, float]:
             "programs_per_s": n / wall}
 
 
-def main(argv: List[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--synthetic", type=int, default=300, help="synthetic programs (seed 0)")
     parser.add_argument("--phase-programs", type=int, default=100, help="synthetic programs timed phase by phase")

@@ -32,7 +32,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any
 
 import torch
 
@@ -57,7 +57,7 @@ GAD_S = 0.233  # GAD on 36 frames 518^2, k = 8, CPU s per sample (benchmarks/res
 QUICKSTART_STEP_CPU_S, QUICKSTART_STEP_VIEWS = 0.893, 8
 
 
-def backbone_flops(config: Dict[str, Any], views: int) -> Dict[str, float]:
+def backbone_flops(config: dict[str, Any], views: int) -> dict[str, float]:
     """Forward FLOPs of one sample with ``views`` views: linear and attention parts."""
     kwargs = {k: v for k, v in (config["model"]["backbone_kwargs"] or {}).items() if k != "gradient_checkpointing"}
     with torch.device("meta"):
@@ -68,7 +68,7 @@ def backbone_flops(config: Dict[str, Any], views: int) -> Dict[str, float]:
     return {"forward": flops["total"], "attention": attention, "linear": flops["total"] - attention}
 
 
-def train_flops(config: Dict[str, Any], views: int) -> float:
+def train_flops(config: dict[str, Any], views: int) -> float:
     """Forward + backward (+ recompute) FLOPs of one training sample."""
     flops = backbone_flops(config, views)
     trains_weights = config["model"]["finetune"] == "full"
@@ -78,19 +78,19 @@ def train_flops(config: Dict[str, Any], views: int) -> float:
     return flops["forward"] + backward + recompute
 
 
-def mean_over_views(config: Dict[str, Any], fn) -> float:
+def mean_over_views(config: dict[str, Any], fn) -> float:
     low, high = config["data"]["train_views"]
     return sum(fn(config, s) for s in range(low, high + 1)) / (high - low + 1)  # views drawn uniformly
 
 
-def distinct(scale: str, out: Path) -> tuple[Dict[str, Any], Dict[str, Any], Dict[str, List[str]]]:
+def distinct(scale: str, out: Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, list[str]]]:
     """Sweeping every file into one folder: the training configs it trains (by the variant that
     trains each), the distinct test configs, and the variants testing each trained checkpoint."""
     ablations = [load_ablation(p) for p in sorted((ROOT / "ablations").glob("*.yaml"))]
     plan = plan_sweep(ablations, scale, out)
     fits = {s.name: s.fit_config for s in plan.steps if s.trains}
     tests = {fingerprint(s.test_config): s.test_config for s in plan.steps}
-    sharing: Dict[str, List[str]] = {name: [] for name in fits}
+    sharing: dict[str, list[str]] = {name: [] for name in fits}
     for step in plan.steps:
         sharing[step.source].append(step.name)
     return fits, tests, sharing
@@ -116,7 +116,7 @@ def main() -> None:
     parser.add_argument("--shard-models", type=int, default=3, help="synthetic models built to measure shard size")
     options = parser.parse_args()
     torch.set_num_threads(1)
-    lines: List[str] = [
+    lines: list[str] = [
         "# Cost of a paper-scale ablation sweep", "",
         f"`python benchmarks/bench_sweep.py --shard-models {options.shard_models}` on {platform.node()} "
         f"({platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}), "

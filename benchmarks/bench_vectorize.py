@@ -22,8 +22,8 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, List
 
 import numpy as np
 
@@ -48,7 +48,7 @@ def rate(run_once: Callable[[], int], repeats: int) -> tuple[float, float]:
     return statistics.median(cpu_rates), statistics.median(wall_rates)
 
 
-def main(argv: List[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "vectorize.md"))

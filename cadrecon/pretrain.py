@@ -11,7 +11,6 @@ ends the weights are written in VGGT's checkpoint layout (``export.path``, by de
 from __future__ import annotations
 
 import sys
-from typing import List, Optional
 
 from cadrecon.models.pretrain import ExportPrior, GeometricPretrainModule
 from cadrecon.train import CadReconCLI, run_lightning_cli
@@ -26,7 +25,7 @@ class PretrainCLI(CadReconCLI):
         parser.set_defaults({"checkpoint.monitor": "val/loss", "checkpoint.mode": "min"})
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "fit":  # accepted for symmetry with ``cadrecon fit``
         argv = argv[1:]

@@ -18,8 +18,9 @@ import logging
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,7 @@ def _step(index: int, total: int, text: str) -> None:
     print(f"\n[{index}/{total}] {text}", file=sys.stderr, flush=True)
 
 
-def split_samples(shards: Path, split: str, frames: Optional[List[int]] = ()) -> Iterator[Any]:
+def split_samples(shards: Path, split: str, frames: list[int] | None = ()) -> Iterator[Any]:
     """Every sample of ``split`` in shard order, decoding only ``frames`` (None: all of them)."""
     from cadrecon.data.reading import decode_sample, iter_split_samples
 
@@ -51,7 +52,7 @@ def split_samples(shards: Path, split: str, frames: Optional[List[int]] = ()) ->
 def most_common_program(shards: Path) -> np.ndarray:
     """The training split's most frequent program (the baseline's constant prediction)."""
     counts: Counter = Counter()
-    first: Dict[bytes, np.ndarray] = {}
+    first: dict[bytes, np.ndarray] = {}
     for sample in split_samples(shards, "train"):
         key = sample.cad.astype(np.int16).tobytes()
         counts[key] += 1
@@ -61,7 +62,7 @@ def most_common_program(shards: Path) -> np.ndarray:
     return first[counts.most_common(1)[0][0]]
 
 
-def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed: int) -> Dict[str, Any]:
+def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed: int) -> dict[str, Any]:
     """Metrics of predicting ``program`` for every test sample, by the same protocol as the model."""
     import torch
 
@@ -79,7 +80,7 @@ def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed
     return {k: finite_or_none(float(v)) for k, v in values.items()}
 
 
-def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> List[Any]:
+def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> list[Any]:
     """Predictions for the first test samples, rendered beside their input views."""
     from cadrecon.eval.report import GalleryItem
     from cadrecon.eval.visualize import render_program
@@ -112,7 +113,7 @@ def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> List[Any]:
 
 
 def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program: np.ndarray,
-                         retrieval: Any, workers: int, seed: int) -> Dict[str, Dict[str, Any]]:
+                         retrieval: Any, workers: int, seed: int) -> dict[str, dict[str, Any]]:
     """The trained model, the constant program and retrieval on real DeepCAD models (``cad_json``,
     built into shards of the quickstart's format, all in the test split): out of distribution for
     a model trained on synthetic programs, so reported, not judged."""
@@ -138,9 +139,9 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
             "retrieval": retrieved}
 
 
-def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: Optional[str] = None,
-               workers: int = 2, max_steps: Optional[int] = None, gallery_items: int = 6,
-               deepcad_json: Optional[str] = None) -> Dict[str, Any]:
+def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: str | None = None,
+               workers: int = 2, max_steps: int | None = None, gallery_items: int = 6,
+               deepcad_json: str | None = None) -> dict[str, Any]:
     """Run the five steps; returns the content of ``metrics.json``. With ``deepcad_json`` (a
     DeepCAD cad_json folder) the same checkpoint and baselines are also scored on those models."""
     from cadrecon.cli import run_group
@@ -164,7 +165,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
 
     _step(2, 5, f"training {config_path.name} -> {train_dir}")
     overrides = [f"--data.root={shards}", f"--trainer.default_root_dir={train_dir}",
-                 f"--trainer.logger.init_args.save_dir={train_dir}", f"--checkpoint.dirpath={train_dir / 'checkpoints'}",
+                 f"--trainer.logger.init_args.save_dir={train_dir}",
+                 f"--checkpoint.dirpath={train_dir / 'checkpoints'}",
                  f"--seed_everything={seed}"]
     if max_steps is not None:
         overrides.append(f"--trainer.max_steps={max_steps}")
@@ -225,7 +227,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     return result
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="cadrecon quickstart", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="runs/quickstart", help="output folder (default: runs/quickstart)")

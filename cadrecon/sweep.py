@@ -23,8 +23,9 @@ anything runs) and written to ``DIR/<variant>/``; see :mod:`cadrecon.eval.runs` 
 Runs are keyed by content: a variant whose training config equals another's (in the files swept
 together, or finished in DIR by an earlier sweep) reuses its checkpoint, and one whose test
 config equals a finished one reuses its metrics, so sweeping every table into one DIR
-(``cadrecon sweep ablations/*.yaml -o DIR``) trains each distinct model once. A finished variant is skipped; a failed one is recorded and the sweep
-goes on (the exit status is 1 if any failed).
+(``cadrecon sweep ablations/*.yaml -o DIR``) trains each distinct model once. A finished
+variant is skipped; a failed one is recorded and the sweep goes on (the exit status is 1 if
+any failed).
 
 Launchers: ``local`` runs ``cadrecon fit`` / ``cadrecon test`` subprocesses one after another;
 ``print`` writes the configs and prints one command line per variant; ``slurm`` writes a job
@@ -51,9 +52,10 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any
 
 import yaml
 
@@ -75,9 +77,9 @@ class AblationError(ValueError):
 @dataclass(frozen=True)
 class Variant:
     name: str
-    train: Dict[str, Any]  # dotted key -> value: what the trained model is
-    test: Dict[str, Any]  # dotted key -> value: test-time only
-    checkpoint_from: Optional[str] = None  # test this variant's checkpoint instead of training
+    train: dict[str, Any]  # dotted key -> value: what the trained model is
+    test: dict[str, Any]  # dotted key -> value: test-time only
+    checkpoint_from: str | None = None  # test this variant's checkpoint instead of training
 
     @property
     def trains(self) -> bool:
@@ -87,17 +89,17 @@ class Variant:
 @dataclass(frozen=True)
 class Ablation:
     path: Path
-    bases: Dict[str, Path]  # scale -> base config
+    bases: dict[str, Path]  # scale -> base config
     table: TableSpec
-    variants: Dict[str, Variant]
-    gallery: Optional[str] = None
+    variants: dict[str, Variant]
+    gallery: str | None = None
 
     @property
     def name(self) -> str:
         return self.path.stem
 
 
-def _overrides(value: Any, where: str) -> Dict[str, Any]:
+def _overrides(value: Any, where: str) -> dict[str, Any]:
     if value is None:
         return {}
     if not isinstance(value, Mapping) or not all(isinstance(k, str) and k for k in value):
@@ -105,7 +107,7 @@ def _overrides(value: Any, where: str) -> Dict[str, Any]:
     return dict(value)
 
 
-def _read_yaml(path: Path) -> Dict[str, Any]:
+def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text())
     except FileNotFoundError:
@@ -144,7 +146,7 @@ def load_ablation(path: str | Path) -> Ablation:
     return Ablation(path, bases, table, variants, gallery)
 
 
-def _bases(value: Any, path: Path) -> Dict[str, Path]:
+def _bases(value: Any, path: Path) -> dict[str, Path]:
     if not isinstance(value, Mapping) or not value:
         raise AblationError(f"{path}: base must map each scale to a config file, e.g. "
                             "{paper: ../configs/full.yaml, quickstart: ../configs/quickstart.yaml}")
@@ -157,7 +159,7 @@ def _bases(value: Any, path: Path) -> Dict[str, Path]:
     return bases
 
 
-def _variants(value: Any, path: Path) -> Dict[str, Variant]:
+def _variants(value: Any, path: Path) -> dict[str, Variant]:
     if not isinstance(value, Mapping) or not value:
         raise AblationError(f"{path}: variants must be a non-empty mapping of name -> overrides")
     variants = {}
@@ -208,16 +210,16 @@ class ConfigResolver:
             cli = ParseOnly(CadReconModule, ShardDataModule, args=[], run=False, seed_everything_default=0,
                             parser_kwargs={"exit_on_error": False})
         self.parser = cli.parser
-        self._bases: Dict[tuple, Dict[str, Any]] = {}
+        self._bases: dict[tuple, dict[str, Any]] = {}
 
-    def _base(self, config_files: Sequence[Path]) -> Dict[str, Any]:
+    def _base(self, config_files: Sequence[Path]) -> dict[str, Any]:
         key = tuple((str(p), Path(p).stat().st_mtime_ns) for p in config_files)  # an edited file is reread
         if key not in self._bases:
             args = [a for p in config_files for a in ("-c", str(p))]
             self._bases[key] = yaml.safe_load(self.parser.dump(self.parser.parse_args(args)))
         return copy.deepcopy(self._bases[key])
 
-    def resolve(self, config_files: Sequence[Path], overrides: Mapping[str, Any]) -> Dict[str, Any]:
+    def resolve(self, config_files: Sequence[Path], overrides: Mapping[str, Any]) -> dict[str, Any]:
         """The full config (every key, defaults filled) of ``config_files`` plus ``overrides``.
 
         Raises ArgumentError (unknown key, wrong type) or KeyError (a path through a non-mapping).
@@ -234,7 +236,7 @@ def shared_resolver() -> ConfigResolver:
     return ConfigResolver()
 
 
-def _set_path(config: Dict[str, Any], dotted: str, value: Any) -> None:
+def _set_path(config: dict[str, Any], dotted: str, value: Any) -> None:
     node = config
     *parents, leaf = dotted.split(".")
     for index, part in enumerate(parents):
@@ -247,7 +249,7 @@ def _set_path(config: Dict[str, Any], dotted: str, value: Any) -> None:
     node[leaf] = value
 
 
-def place(config: Dict[str, Any], output_dir: Path, checkpoint_dir: Path) -> Dict[str, Any]:
+def place(config: dict[str, Any], output_dir: Path, checkpoint_dir: Path) -> dict[str, Any]:
     """``config`` writing everything under ``output_dir`` (trainer root, every logger) and its
     checkpoints into ``checkpoint_dir``."""
     config = copy.deepcopy(config)
@@ -266,7 +268,7 @@ def fingerprint(config: Mapping[str, Any]) -> str:
     return hashlib.sha256(json.dumps(neutral, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def parameter_counts(config: Mapping[str, Any]) -> Dict[str, int]:
+def parameter_counts(config: Mapping[str, Any]) -> dict[str, int]:
     """Trainable and total parameters of the config's model, built on the meta device (no
     memory, no weights: the counts do not depend on them)."""
     import torch
@@ -288,8 +290,8 @@ class Step:
 
     ablation: Ablation  # the (first) file that defines the variant
     variant: Variant
-    test_config: Dict[str, Any]
-    fit_config: Optional[Dict[str, Any]]  # None: tests ``source``'s checkpoint
+    test_config: dict[str, Any]
+    fit_config: dict[str, Any] | None  # None: tests ``source``'s checkpoint
     source: str  # the variant whose checkpoint is tested (itself when it trains)
     note: str = ""
 
@@ -304,10 +306,10 @@ class Step:
 
 @dataclass
 class SweepPlan:
-    ablations: List[Ablation]
+    ablations: list[Ablation]
     scale: str
     out: Path
-    steps: List[Step] = field(default_factory=list)
+    steps: list[Step] = field(default_factory=list)
 
     def step(self, name: str) -> Step:
         return next(s for s in self.steps if s.name == name)
@@ -322,8 +324,8 @@ def shards_root(shards: str) -> str:
 
 
 def plan_sweep(ablations: Sequence[Ablation], scale: str, out: Path, extra_configs: Sequence[Path] = (),
-               shards: Optional[str] = None, only: Optional[Sequence[str]] = None,
-               resolver: Optional[ConfigResolver] = None, nodes: int = 1) -> SweepPlan:
+               shards: str | None = None, only: Sequence[str] | None = None,
+               resolver: ConfigResolver | None = None, nodes: int = 1) -> SweepPlan:
     """Resolve every variant's configs: the variants that train (of every file) first, then the
     ones that test their checkpoints. A variant whose training config equals an earlier one's (or
     a finished run's in ``out``) tests that checkpoint instead of training; a name in several
@@ -343,15 +345,15 @@ def plan_sweep(ablations: Sequence[Ablation], scale: str, out: Path, extra_confi
         raise AblationError(f"--only names unknown variants {unknown} (variants: {', '.join(sorted(defined))})")
 
     plan = SweepPlan(ablations, scale, out)
-    trained_by_fingerprint: Dict[str, str] = {}
-    planned: Dict[str, Step] = {}
+    trained_by_fingerprint: dict[str, str] = {}
+    planned: dict[str, Step] = {}
     for ablation in ablations:
         if scale not in ablation.bases:
             raise AblationError(f"{ablation.path}: no base config for scale {scale!r} "
                                 f"(has {', '.join(ablation.bases)})")
         files = [ablation.bases[scale], *[Path(p).resolve() for p in extra_configs]]
 
-        def resolve(variant: Variant, overrides: Mapping[str, Any]) -> Dict[str, Any]:
+        def resolve(variant: Variant, overrides: Mapping[str, Any]) -> dict[str, Any]:
             try:
                 return resolver.resolve(files, {**common, **overrides})
             except Exception as error:  # jsonargparse's ArgumentError, or a path through a scalar
@@ -396,7 +398,7 @@ def plan_sweep(ablations: Sequence[Ablation], scale: str, out: Path, extra_confi
     return plan
 
 
-def _test_placed(config: Dict[str, Any], out: Path, name: str) -> Dict[str, Any]:
+def _test_placed(config: dict[str, Any], out: Path, name: str) -> dict[str, Any]:
     return place(config, out / name / "test", out / name / "checkpoints")
 
 
@@ -405,11 +407,11 @@ def _dump(config: Mapping[str, Any]) -> str:
     return yaml.safe_dump(dict(config), sort_keys=False)
 
 
-def _record(paths: VariantPaths) -> Dict[str, Any]:
+def _record(paths: VariantPaths) -> dict[str, Any]:
     return read_json(paths.record) if paths.record.is_file() else {}
 
 
-def _checkpoint_in(directory: Path) -> Optional[Path]:
+def _checkpoint_in(directory: Path) -> Path | None:
     """The checkpoint a finished training leaves: the best by the monitored metric, else the last
     (a run too short to validate has no best)."""
     for name in ("best.ckpt", "last.ckpt"):
@@ -418,7 +420,7 @@ def _checkpoint_in(directory: Path) -> Optional[Path]:
     return None
 
 
-def _find_finished(out: Path, key: str, value: str, exclude: str) -> Optional[VariantPaths]:
+def _find_finished(out: Path, key: str, value: str, exclude: str) -> VariantPaths | None:
     """Another variant folder of ``out`` whose record has ``key == value`` and that finished it."""
     for name, paths in variant_dirs(out).items():
         record = _record(paths)
@@ -438,7 +440,7 @@ def _tail(path: Path, lines: int = 25) -> str:
         return ""
 
 
-def rebuild_summary(out: Path, ablations: Sequence[Ablation] = (), scale: Optional[str] = None) -> Dict[str, Any]:
+def rebuild_summary(out: Path, ablations: Sequence[Ablation] = (), scale: str | None = None) -> dict[str, Any]:
     """DIR/sweep.json from the variant folders, keeping the tables of earlier sweeps into DIR."""
     summary_path = out / SWEEP_FILE
     summary = read_json(summary_path) if summary_path.is_file() else {"tables": {}}
@@ -456,7 +458,7 @@ def rebuild_summary(out: Path, ablations: Sequence[Ablation] = (), scale: Option
 
 
 # ------------------------------------------------------------------------- launchers
-def cli_command(*args: str) -> List[str]:
+def cli_command(*args: str) -> list[str]:
     """``cadrecon ARGS`` through this interpreter (the console script may not be on PATH)."""
     return [sys.executable, "-m", "cadrecon.cli", *args]
 
@@ -468,7 +470,7 @@ SRUN_TEST = ["srun", "--nodes=1", "--ntasks=1", "--ntasks-per-node=1", "--kill-o
 ONE_DEVICE = ["--trainer.devices=1", "--trainer.num_nodes=1"]
 
 
-def _run_logged(command: List[str], log_path: Path) -> int:
+def _run_logged(command: list[str], log_path: Path) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("WANDB_MODE", "offline")
     with open(log_path, "w") as log_file:
@@ -486,9 +488,9 @@ class LocalRunner:
 
     def __init__(self, plan: SweepPlan, srun: bool = False) -> None:
         self.plan, self.srun = plan, srun
-        self._params: Dict[str, Dict[str, Any]] = {}  # fit fingerprint -> parameter counts
+        self._params: dict[str, dict[str, Any]] = {}  # fit fingerprint -> parameter counts
 
-    def run(self) -> Dict[str, str]:
+    def run(self) -> dict[str, str]:
         statuses = {}
         for index, step in enumerate(self.plan.steps, 1):
             started = time.time()
@@ -506,7 +508,7 @@ class LocalRunner:
     def _paths(self, name: str) -> VariantPaths:
         return VariantPaths(self.plan.out / name)
 
-    def _update(self, step: Step, **fields: Any) -> Dict[str, Any]:
+    def _update(self, step: Step, **fields: Any) -> dict[str, Any]:
         paths = self._paths(step.name)
         record = {**_record(paths), **fields}
         write_json(paths.record, record)
@@ -544,7 +546,7 @@ class LocalRunner:
         self._test(step, paths, checkpoint, prefix)
         return "done"
 
-    def _collect(self, step: Step) -> Optional[str]:
+    def _collect(self, step: Step) -> str | None:
         """Metrics of a test that already ran (a printed command, or a sweep stopped before it
         recorded them): the config check above makes sure they are this config's."""
         paths = self._paths(step.name)
@@ -604,7 +606,7 @@ class LocalRunner:
         self._update(step, test_s=round(time.time() - started, 1))
         self._write_metrics(step, read_json(written[0]))
 
-    def _write_metrics(self, step: Step, metrics: Dict[str, Any]) -> None:
+    def _write_metrics(self, step: Step, metrics: dict[str, Any]) -> None:
         key = json.dumps(step.test_config["model"], sort_keys=True, default=str)
         if key not in self._params:
             try:
@@ -620,7 +622,7 @@ class StepFailed(RuntimeError):
     """One variant failed; the sweep records why and goes on with the others."""
 
 
-def print_commands(plan: SweepPlan) -> List[str]:
+def print_commands(plan: SweepPlan) -> list[str]:
     """Write every variant's configs and return one shell line per variant still to run."""
     lines = []
     for step in plan.steps:
@@ -645,7 +647,8 @@ def _write_configs(plan: SweepPlan, step: Step, paths: VariantPaths) -> None:
     paths.config.write_text(_dump(step.test_config))
     if step.trains:
         paths.fit_config.write_text(_dump(step.fit_config))
-    record = {**_record(paths), "variant": step.name, "ablation": str(step.ablation.path.resolve()), "scale": plan.scale,
+    record = {**_record(paths), "variant": step.name, "ablation": str(step.ablation.path.resolve()),
+              "scale": plan.scale,
               "trains": step.trains, "source": step.source, "note": step.note,
               "test_fingerprint": fingerprint(step.test_config),
               "fit_fingerprint": fingerprint(step.fit_config) if step.trains else None}
@@ -695,9 +698,9 @@ def write_slurm(plan: SweepPlan, sweep_args: Sequence[str], nodes: int = 1) -> P
 
 
 # ------------------------------------------------------------------------------- main
-def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: Optional[Sequence[str]] = None,
-          launcher: str = "local", shards: Optional[str] = None, config: Sequence[str] = (), nodes: int = 1,
-          srun: bool = False) -> Dict[str, Any]:
+def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: Sequence[str] | None = None,
+          launcher: str = "local", shards: str | None = None, config: Sequence[str] = (), nodes: int = 1,
+          srun: bool = False) -> dict[str, Any]:
     """Run (``local``), print (``print``) or write a SLURM array for (``slurm``) every variant of
     the ablation files; returns the sweep summary (DIR/sweep.json's content, plus ``statuses``
     of this run's variants for ``local``). ``nodes``: nodes per training run; ``srun``: run the
@@ -732,7 +735,7 @@ def sweep(ablations: str | Sequence[str], out: str, scale: str = "paper", only: 
     return summary
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="cadrecon sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("ablations", nargs="+", metavar="ABLATION",

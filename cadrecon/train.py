@@ -19,13 +19,12 @@ import os
 import random
 import sys
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 import torch
 from jsonargparse import ActionYesNo
-from lightning.pytorch import Callback
-from lightning.pytorch import Trainer
+from lightning.pytorch import Callback, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
@@ -43,7 +42,7 @@ class ExactResume(Callback):
     run draws the same views and the same dropout masks as one that was never interrupted.
     """
 
-    def state_dict(self) -> Dict[str, Any]:
+    def state_dict(self) -> dict[str, Any]:
         # numpy's key array is stored as a list: checkpoints must load with weights_only=True,
         # which refuses numpy objects.
         name, key, position, has_gauss, cached_gaussian = np.random.get_state()
@@ -53,7 +52,7 @@ class ExactResume(Callback):
             state["cuda"] = torch.cuda.get_rng_state_all()
         return state
 
-    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         random.setstate(state_dict["python"])
         name, key, position, has_gauss, cached_gaussian = state_dict["numpy"]
         np.random.set_state((name, np.asarray(key, dtype=np.uint32), position, has_gauss, cached_gaussian))
@@ -62,7 +61,7 @@ class ExactResume(Callback):
             torch.cuda.set_rng_state_all(state_dict["cuda"])
 
 
-def newest_loadable_checkpoint(folder: Path) -> Optional[Path]:
+def newest_loadable_checkpoint(folder: Path) -> Path | None:
     """The most recently written ``*.ckpt`` of ``folder`` that loads (weights_only, tensors
     memory-mapped: cheap); a truncated or unreadable one is skipped with a warning."""
     candidates = sorted(folder.glob("*.ckpt"), key=lambda p: (p.stat().st_mtime, p.name == "last.ckpt"), reverse=True)
@@ -78,7 +77,7 @@ def newest_loadable_checkpoint(folder: Path) -> Optional[Path]:
     return None
 
 
-def resume_checkpoint(trainer: Trainer) -> Optional[str]:
+def resume_checkpoint(trainer: Trainer) -> str | None:
     """What ``fit`` resumes from: the newest loadable checkpoint of the run's checkpoint folder."""
     folder = Path(trainer.checkpoint_callback.dirpath)
     found = newest_loadable_checkpoint(folder) if folder.is_dir() else None
@@ -112,7 +111,7 @@ class CadReconCLI(LightningCLI):
             checkpoints.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
         return trainer
 
-    def fit(self, model, ckpt_path: Optional[str] = None, **kwargs: Any) -> None:
+    def fit(self, model, ckpt_path: str | None = None, **kwargs: Any) -> None:
         """``trainer.fit``, resuming by default (module doc)."""
         # .get: a subclass that builds its own parser (without --fresh) resumes always
         if ckpt_path is None and not self.config[self.subcommand].get("fresh", False):
@@ -120,7 +119,7 @@ class CadReconCLI(LightningCLI):
         self.trainer.fit(model, ckpt_path=ckpt_path, **kwargs)
 
 
-def run_lightning_cli(argv: List[str], run: bool = True, model_class: type = CadReconModule,
+def run_lightning_cli(argv: list[str], run: bool = True, model_class: type = CadReconModule,
                       cli_class: type = CadReconCLI) -> LightningCLI:
     """Parse ``argv`` (``fit -c X.yaml ...``, or without the sub-command when ``run`` is False)
     and run it; returns the CLI with its model, datamodule and trainer."""

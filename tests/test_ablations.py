@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import FIXTURES, ROOT
+
 from cadrecon.sweep import AblationError, ConfigResolver, fingerprint, load_ablation, place, plan_sweep
 
 ABLATIONS = sorted((ROOT / "ablations").glob("*.yaml"))
@@ -62,7 +62,8 @@ def test_paper_numbers_are_the_papers(path):
                 assert f"{value:,}" in PAPER.read_text(), (row.label, value)
                 continue
             printed = {f"{value:.4f}", f"{value:.5f}"}
-            assert printed & source_numbers, f"{path.name}: {row.label} {metric}={value} not in {ablation.table.paper_label}"
+            label = ablation.table.paper_label
+            assert printed & source_numbers, f"{path.name}: {row.label} {metric}={value} not in {label}"
 
 
 @pytest.mark.parametrize("path", ABLATIONS, ids=lambda p: p.stem)
@@ -107,7 +108,8 @@ def test_the_paper_scale_sweep_trains_the_full_model_once(plans):
     assert len({fingerprint(s.test_config) for s in same_test}) == 1
     assert fingerprint(step("camera", "camera_output").test_config) == \
         fingerprint(step("selection_terms", "random_views").test_config)
-    assert fingerprint(step("views", "views_1").test_config) == fingerprint(step("comparison", "ours_single").test_config)
+    assert fingerprint(step("views", "views_1").test_config) == \
+        fingerprint(step("comparison", "ours_single").test_config)
 
 
 def test_sweeping_every_table_together_trains_each_distinct_model_once(resolver, tmp_path):

@@ -11,8 +11,20 @@ import pytest
 
 from cadrecon.cad import constants as C
 from cadrecon.cad.commands import vectorize
-from cadrecon.cad.deepcad_io import (cut_at_eos, deepcad_id, id_file_name, iter_results, pad_vector, read_cad_json,
-                                     read_cad_vec, read_result, read_split, write_cad_vec, write_result, write_split)
+from cadrecon.cad.deepcad_io import (
+    cut_at_eos,
+    deepcad_id,
+    id_file_name,
+    iter_results,
+    pad_vector,
+    read_cad_json,
+    read_cad_vec,
+    read_result,
+    read_split,
+    write_cad_vec,
+    write_result,
+    write_split,
+)
 from cadrecon.cad.errors import LimitExceeded, MalformedSource, UnsupportedEntity
 from cadrecon.cli import main as cli_main
 

@@ -12,10 +12,23 @@ import trimesh
 from cadrecon.cad import constants as C
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, ExtrudeGeom, LineGeom, PlaneGeom
 from cadrecon.cad.kernel import EmptyShapeError, InvalidSolidError, KernelError, build_solid, shape_volume
-from cadrecon.cad.mesh import (FINE_TESSELLATION, PROTOCOL_TESSELLATION, BuildJob, export_shape, read_step,
-                               sample_surface, tessellate)
-from cadrecon.cad.pointcloud import (PointCloudError, chamfer_distance, normalize_prediction, read_point_cloud,
-                                     subsample, write_point_cloud)
+from cadrecon.cad.mesh import (
+    FINE_TESSELLATION,
+    PROTOCOL_TESSELLATION,
+    BuildJob,
+    export_shape,
+    read_step,
+    sample_surface,
+    tessellate,
+)
+from cadrecon.cad.pointcloud import (
+    PointCloudError,
+    chamfer_distance,
+    normalize_prediction,
+    read_point_cloud,
+    subsample,
+    write_point_cloud,
+)
 
 XY = PlaneGeom(origin=np.zeros(3), x_axis=np.array([1.0, 0, 0]), y_axis=np.array([0, 1.0, 0]),
                normal=np.array([0, 0, 1.0]))

@@ -15,15 +15,23 @@ from functools import partial
 
 import numpy as np
 import pytest
+from conftest import ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cadrecon.cad import constants as C
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, ExtrudeGeom, LineGeom, PlaneGeom
 from cadrecon.cad.mesh import BuildJob
-from cadrecon.cad.pool import (CRASHED, FAILED, OK, TIMEOUT, WorkerPool, WorkerStartError, build_many,
-                               default_start_method)
-from conftest import ROOT
+from cadrecon.cad.pool import (
+    CRASHED,
+    FAILED,
+    OK,
+    TIMEOUT,
+    WorkerPool,
+    WorkerStartError,
+    build_many,
+    default_start_method,
+)
 
 # Tasks are stdlib calls run by ``operator.call``: workers unpickle them without importing this
 # module (and hypothesis), so a replacement worker is ready in milliseconds.

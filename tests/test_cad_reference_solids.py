@@ -14,6 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import DEEPCAD
 
 from cadrecon.cad import constants as C
 from cadrecon.cad.deepcad_io import read_cad_json
@@ -21,7 +22,6 @@ from cadrecon.cad.kernel import build_solid
 from cadrecon.cad.mesh import sample_surface
 from cadrecon.cad.pointcloud import chamfer_distance, read_point_cloud
 from cadrecon.cad.sequence import CADSequence
-from conftest import DEEPCAD
 
 pytestmark = pytest.mark.slow
 

@@ -8,6 +8,7 @@ import pickle
 
 import numpy as np
 import pytest
+from conftest import DEEPCAD
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -15,13 +16,11 @@ from hypothesis.extra.numpy import arrays
 from cadrecon.cad import constants as C
 from cadrecon.cad.curves import Arc, Line
 from cadrecon.cad.deepcad_io import read_cad_json
-from cadrecon.cad.errors import (CadError, EmptyProgram, InvalidVector, LimitExceeded, MalformedSource,
-                                 UnsupportedEntity)
+from cadrecon.cad.errors import CadError, EmptyProgram, InvalidVector, LimitExceeded, MalformedSource, UnsupportedEntity
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, LineGeom
 from cadrecon.cad.plane import CoordSystem
 from cadrecon.cad.sequence import CADSequence
 from cadrecon.cad.sketch import Loop
-from conftest import DEEPCAD
 
 JSON_DIR = DEEPCAD / "cad_json" / "0000"
 REFERENCE_IDS = sorted(p.stem for p in (DEEPCAD / "reference" / "vec").glob("*.npy"))

@@ -14,23 +14,23 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator, Optional
 
 import pytest
 import torch
+from conftest import ROOT
 
 from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.data.reading import ShardError, SplitShards, shard_location
-from conftest import ROOT
 
 
 class ShardHandler(http.server.SimpleHTTPRequestHandler):
     """Serves a folder; ``cut`` names a file sent only half (the connection then closes, as when
     the server dies mid-transfer), ``stall`` one whose second half never comes."""
 
-    cut: Optional[str] = None
-    stall: Optional[str] = None
+    cut: str | None = None
+    stall: str | None = None
     requests: list
 
     def log_message(self, *args) -> None:  # keep the test output clean

@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import pytest
 import torch
 
-from cadrecon.cad.constants import EOS_IDX, EXT_IDX, CIRCLE_IDX, PAD_VAL, SOL_IDX
+from cadrecon.cad.constants import CIRCLE_IDX, EOS_IDX, EXT_IDX, PAD_VAL, SOL_IDX
 from cadrecon.data.build import encode_png, write_shard
 from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.data.reading import ShardError
@@ -53,10 +53,11 @@ def frame_depth(frame: int) -> np.ndarray:
 
 
 def sample_members(index: int, with_depth: bool = False,
-                   change: Optional[Callable[[Dict[str, np.ndarray]], None]] = None) -> List[Tuple[str, bytes]]:
+                   change: Callable[[dict[str, np.ndarray]], None] | None = None) -> list[tuple[str, bytes]]:
     rng = np.random.default_rng(index)
     arrays = {"cad.npy": program(),
-              "intrinsics.npy": np.tile(np.array([[30, 0, 13.5], [0, 30, 13.5], [0, 0, 1]], np.float32), (FRAMES, 1, 1)),
+              "intrinsics.npy": np.tile(np.array([[30, 0, 13.5], [0, 30, 13.5], [0, 0, 1]], np.float32),
+                                        (FRAMES, 1, 1)),
               "extrinsics.npy": np.tile(np.eye(3, 4, dtype=np.float32), (FRAMES, 1, 1)),
               "points.npy": rng.uniform(-0.5, 0.5, (POINTS, 3)).astype(np.float32)}
     if change is not None:
@@ -73,7 +74,7 @@ def sample_members(index: int, with_depth: bool = False,
     return members
 
 
-def write_dataset(root: Path, samples: Dict[str, List[List[Tuple[str, bytes]]]]) -> Path:
+def write_dataset(root: Path, samples: dict[str, list[list[tuple[str, bytes]]]]) -> Path:
     """One shard per split (``{split}-000000.tar``) holding ``samples[split]``, and the manifest."""
     root.mkdir(parents=True, exist_ok=True)
     shards, counts = {}, {}
@@ -92,14 +93,14 @@ def datamodule(root: Path, **overrides) -> ShardDataModule:
     return ShardDataModule(str(root), **{**options, **overrides})
 
 
-def set_value(name: str, where: Tuple, value) -> Callable[[Dict[str, np.ndarray]], None]:
-    def change(arrays: Dict[str, np.ndarray]) -> None:
+def set_value(name: str, where: tuple, value) -> Callable[[dict[str, np.ndarray]], None]:
+    def change(arrays: dict[str, np.ndarray]) -> None:
         arrays[name][where] = value
     return change
 
 
-def replace(name: str, value: np.ndarray) -> Callable[[Dict[str, np.ndarray]], None]:
-    def change(arrays: Dict[str, np.ndarray]) -> None:
+def replace(name: str, value: np.ndarray) -> Callable[[dict[str, np.ndarray]], None]:
+    def change(arrays: dict[str, np.ndarray]) -> None:
         arrays[name] = value
     return change
 

@@ -263,7 +263,8 @@ def test_loss_set_weights_and_switches_heads(deepcad_fixtures: Path) -> None:
 
 
 # The named inputs a loss head may take (cadrecon/models/losses.py's docstring).
-LOSS_INPUTS = ("command_logits", "args_logits", "cad", "camera_pred", "camera_target", "camera_valid")
+LOSS_INPUTS = ("command_logits", "args_logits", "cad", "camera_pred", "camera_target", "camera_valid",
+               "depth_pred", "depth_conf", "depths", "view_mask")
 
 
 @pytest.mark.parametrize("name", LOSSES.names())
@@ -279,6 +280,11 @@ def test_every_loss_head_takes_named_inputs_and_returns_a_differentiable_total(n
                   cad=reference_batch(deepcad_fixtures, ["00000061"]),
                   camera_pred=(target + 0.1).requires_grad_(), camera_target=target,
                   camera_valid=torch.ones(1, 2, dtype=torch.bool))
+    depths = torch.zeros(1, 2, 6, 6)
+    depths[:, :, 1:5, 1:5] = torch.rand(1, 2, 4, 4) + 1  # a foreground square, background 0
+    inputs.update(depth_pred=(torch.rand(1, 2, 6, 6) + 1).requires_grad_(),
+                  depth_conf=(torch.rand(1, 2, 6, 6) + 1.5).requires_grad_(), depths=depths,
+                  view_mask=torch.ones(1, 2, dtype=torch.bool))
     out = head(**{key: inputs[key] for key in wanted})
     total = out["total"]
     assert total.ndim == 0 and torch.isfinite(total)

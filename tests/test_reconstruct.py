@@ -14,16 +14,15 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from PIL import Image
-
 from conftest import ROOT
+from PIL import Image
 from test_reconstruct_cameras import write_colmap, write_ours, write_transforms
 from test_reconstruct_views import write_video
 
+from cadrecon.errors import EXIT_USAGE
 from cadrecon.reconstruct import ReconstructError
 from cadrecon.reconstruct.checkpoint import load_model
 from cadrecon.reconstruct.outputs import build_solid_files, describe_program
-from cadrecon.errors import EXIT_USAGE
 from cadrecon.reconstruct.pipeline import EXIT_NO_VALID_SOLID, main, reconstruct
 
 FRAME_SIZE = 112

@@ -7,12 +7,11 @@ from __future__ import annotations
 import json
 import subprocess
 from pathlib import Path
-from typing import List
 
 import pytest
 import yaml
-
 from conftest import ROOT
+
 from cadrecon import sweep as sweep_module
 from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json
 from cadrecon.sweep import sweep
@@ -44,10 +43,10 @@ class FakeCommands:
     checkpoint, a test leaves the test_metrics.json that the module's test stage writes."""
 
     def __init__(self, fail: tuple[str, ...] = ()) -> None:
-        self.calls: List[tuple[str, str]] = []
+        self.calls: list[tuple[str, str]] = []
         self.fail = fail
 
-    def __call__(self, command: List[str], log_path: Path) -> int:
+    def __call__(self, command: list[str], log_path: Path) -> int:
         stage, config_path = command[3], Path(command[5])
         config = yaml.safe_load(config_path.read_text())
         variant = config_path.parent.name
@@ -86,7 +85,8 @@ def test_each_distinct_model_trains_once_and_each_distinct_test_runs_once(tmp_pa
     assert records["base"]["source"] == "attention" and not records["base"]["trains"]
     assert records["two_views"]["checkpoint"] == str(out / "max_pool" / "checkpoints" / "last.ckpt")
     metrics = read_json(VariantPaths(out / "two_views").metrics)
-    assert metrics["acc_cmd"] == pytest.approx(0.35) and metrics["checkpoint"].endswith("max_pool/checkpoints/last.ckpt")
+    assert metrics["acc_cmd"] == pytest.approx(0.35)
+    assert metrics["checkpoint"].endswith("max_pool/checkpoints/last.ckpt")
     assert metrics["params_trainable"] > 0 and metrics["params_total"] >= metrics["params_trainable"]
     # every variant's resolved config is kept, the test's under config.yaml, the training's under fit.yaml
     assert yaml.safe_load((out / "two_views" / "config.yaml").read_text())["data"]["eval_views"] == 2
@@ -226,7 +226,8 @@ def test_slurm_two_nodes_of_four_gpus_with_shards_from_a_url(tmp_path, monkeypat
     ablation.write_text(yaml.safe_dump({
         "base": {"paper": str(ROOT / "configs" / "full.yaml")},
         "table": {"columns": ["acc_cmd"], "rows": [{"label": v, "variant": v} for v in ("attention", "random")]},
-        "variants": {"attention": {}, "random": {"checkpoint_from": "attention", "test": {"data.selection": "random"}}}}))
+        "variants": {"attention": {},
+                     "random": {"checkpoint_from": "attention", "test": {"data.selection": "random"}}}}))
     out, url = tmp_path / "sweep", "https://data.example.org/cadrecon/shards"
     sweep(str(ablation), str(out), scale="paper", launcher="slurm", shards=url, nodes=2)
     script = (out / "sweep.sbatch").read_text()

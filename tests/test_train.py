@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from conftest import ROOT
 
 QUICKSTART = str(ROOT / "configs" / "quickstart.yaml")

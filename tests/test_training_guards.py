@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_model_overfit import _tiny_model
 
 from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.models.module import NonFiniteLossError
-from test_model_overfit import _tiny_model
 
 
 class PoisonAtStep:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Union
 
 import numpy as np
 
@@ -56,7 +55,7 @@ class Line:
     end: np.ndarray
 
     @staticmethod
-    def from_dict(stat: dict) -> "Line":
+    def from_dict(stat: dict) -> Line:
         return Line(_xy(stat["start_point"], "Line3D start_point"), _xy(stat["end_point"], "Line3D end_point"))
 
     @property
@@ -68,19 +67,19 @@ class Line:
     def direction(self, from_start: bool = True) -> np.ndarray:
         return self.end - self.start
 
-    def reversed(self) -> "Line":
+    def reversed(self) -> Line:
         return Line(self.end, self.start)
 
-    def transformed(self, translate, scale) -> "Line":
+    def transformed(self, translate, scale) -> Line:
         return Line((self.start + translate) * scale, (self.end + translate) * scale)
 
-    def quantized(self) -> "Line":
+    def quantized(self) -> Line:
         return Line(Q.to_code(self.start), Q.to_code(self.end))
 
     def to_vector(self) -> np.ndarray:
         return _row(LINE_IDX, [self.end[0], self.end[1], PAD_VAL, PAD_VAL, PAD_VAL])
 
-    def to_geometry(self, translate, scale) -> Optional[LineGeom]:
+    def to_geometry(self, translate, scale) -> LineGeom | None:
         """Local geometry; None for a zero-length line, which DeepCAD leaves out of the wire."""
         line = self.transformed(translate, scale)
         if np.allclose(line.start, line.end):
@@ -106,10 +105,10 @@ class Arc:
     radius: float
     start_angle: float
     end_angle: float
-    ccw: Optional[int] = None
+    ccw: int | None = None
 
     @staticmethod
-    def from_dict(stat: dict) -> "Arc":
+    def from_dict(stat: dict) -> Arc:
         center = _xy(stat["center_point"], "Arc3D center_point")
         ref_vec = _xy(stat["reference_vector"], "Arc3D reference_vector")
         try:
@@ -126,7 +125,7 @@ class Arc:
                    mid, center, radius, start_angle, end_angle)
 
     @staticmethod
-    def from_chord(start: np.ndarray, end: np.ndarray, sweep_code: int, ccw: int) -> "Arc":
+    def from_chord(start: np.ndarray, end: np.ndarray, sweep_code: int, ccw: int) -> Arc:
         """The quantized arc of a vector row (DeepCAD's ``Arc.from_vector``): centre on the side
         given by ``ccw``, radius from the chord and the sweep. Coincident end points give a
         degenerate arc (DeepCAD decodes it as a zero-length line)."""
@@ -187,7 +186,7 @@ class Arc:
     def direction(self, from_start: bool = True) -> np.ndarray:
         return self.mid - self.start if from_start else self.end - self.mid
 
-    def reversed(self) -> "Arc":
+    def reversed(self) -> Arc:
         # The mid point (hence the geometry) stays; only the travel direction and its flag flip.
         # A degenerate arc is a point: it has no direction to reverse and keeps its flag.
         if self.degenerate:
@@ -196,12 +195,12 @@ class Arc:
         return Arc(self.end, self.start, self.mid, self.center, self.radius,
                    self.start_angle, self.end_angle, ccw)
 
-    def transformed(self, translate, scale) -> "Arc":
+    def transformed(self, translate, scale) -> Arc:
         return Arc((self.start + translate) * scale, (self.end + translate) * scale,
                    (self.mid + translate) * scale, (self.center + translate) * scale,
                    abs(self.radius * scale), self.start_angle, self.end_angle, self.ccw)
 
-    def quantized(self) -> "Arc":
+    def quantized(self) -> Arc:
         start, mid, end = Q.to_code(self.start), Q.to_code(self.mid), Q.to_code(self.end)
         ccw = int(cross2(mid - start, end - start) >= 0)
         start_code, end_code = Q.sweep_to_code([self.start_angle, self.end_angle])
@@ -214,7 +213,7 @@ class Arc:
         sweep_code = max(abs(self.start_angle - self.end_angle), 1)
         return _row(ARC_IDX, [self.end[0], self.end[1], sweep_code, self.ccw, PAD_VAL])
 
-    def to_geometry(self, translate, scale) -> Optional[ArcGeom]:
+    def to_geometry(self, translate, scale) -> ArcGeom | None:
         if self.degenerate:
             return None
         arc = self.transformed(translate, scale)
@@ -227,7 +226,7 @@ class Circle:
     radius: float
 
     @staticmethod
-    def from_dict(stat: dict) -> "Circle":
+    def from_dict(stat: dict) -> Circle:
         try:
             radius = float(stat["radius"])
         except (TypeError, ValueError) as exc:
@@ -251,13 +250,13 @@ class Circle:
     def direction(self, from_start: bool = True) -> np.ndarray:
         return self.center - self.start
 
-    def reversed(self) -> "Circle":
+    def reversed(self) -> Circle:
         return self
 
-    def transformed(self, translate, scale) -> "Circle":
+    def transformed(self, translate, scale) -> Circle:
         return Circle((self.center + translate) * scale, self.radius * scale)
 
-    def quantized(self) -> "Circle":
+    def quantized(self) -> Circle:
         return Circle(Q.to_code(self.center), int(Q.to_code(self.radius, low=1)))
 
     def to_vector(self) -> np.ndarray:
@@ -268,7 +267,7 @@ class Circle:
         return CircleGeom(circle.center, abs(float(circle.radius)))
 
 
-Curve = Union[Line, Arc, Circle]
+Curve = Line | Arc | Circle
 
 _FROM_DICT = {"Line3D": Line.from_dict, "Arc3D": Arc.from_dict, "Circle3D": Circle.from_dict}
 

@@ -16,12 +16,9 @@ decoding raises, and nothing else; any code is otherwise taken at face value (a 
 
 from __future__ import annotations
 
-from typing import List
-
 import numpy as np
 
-from cadrecon.cad.constants import (ARC_IDX, CIRCLE_IDX, EOS_IDX, EXT_IDX, LINE_IDX, N_ARGS_SKETCH, ROW_WIDTH,
-                                    SOL_IDX)
+from cadrecon.cad.constants import ARC_IDX, CIRCLE_IDX, EOS_IDX, EXT_IDX, LINE_IDX, N_ARGS_SKETCH, ROW_WIDTH, SOL_IDX
 from cadrecon.cad.curves import Arc, Circle, Curve, Line
 from cadrecon.cad.errors import InvalidVector
 from cadrecon.cad.extrude import Extrude
@@ -107,7 +104,7 @@ def _extrude(block: np.ndarray, first_row: int) -> Extrude:
                    extent_type, e1, e2, np.array([px, py, pz], dtype=np.int64), size, is_quantized=True)
 
 
-def deepcad_program(vec) -> List[Extrude]:
+def deepcad_program(vec) -> list[Extrude]:
     """The extrusions DeepCAD's ``CADSequence.from_vector(vec, is_numerical=True)`` decodes:
     one block per Ext row, from the row after the previous Ext; rows after the last Ext are
     ignored. No Ext row at all fails (``create_CAD`` indexes ``seq[0]``)."""

@@ -17,8 +17,8 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Dict, Iterator, List, Tuple, Union
 
 import h5py
 import numpy as np
@@ -27,7 +27,7 @@ from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, EOS_VEC, MAX_TOTAL_LEN, N_
 from cadrecon.cad.errors import CadError, LimitExceeded, MalformedSource
 from cadrecon.cad.sequence import CADSequence, program_rows
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 SPLIT_PHASES = ("train", "validation", "test")
 RESULT_SUFFIX = "_vec.h5"
@@ -73,7 +73,7 @@ def read_cad_json(path: PathLike) -> CADSequence:
     """A ``cad_json`` file as an unquantized sequence; every error names the file."""
     source = str(path)
     try:
-        with open(path, "r") as fp:
+        with open(path) as fp:
             data = json.load(fp)
     except OSError as exc:
         raise MalformedSource(f"cannot read: {exc.strerror}", source=source) from exc
@@ -173,13 +173,13 @@ def write_result(folder: PathLike, data_id: str, out_vec: np.ndarray, gt_vec: np
     return path
 
 
-def read_result(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
+def read_result(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(out_vec, gt_vec) of one ``<id>_vec.h5``."""
     with _open_h5(path) as fp:
         return _read_int_dataset(fp, "out_vec", str(path)), _read_int_dataset(fp, "gt_vec", str(path))
 
 
-def iter_results(folder: PathLike) -> Iterator[Tuple[str, np.ndarray, np.ndarray]]:
+def iter_results(folder: PathLike) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     """(id, out_vec, gt_vec) for every ``<id>_vec.h5`` in ``folder``, in ``sorted(os.listdir)``
     order as DeepCAD's evaluation scripts read them; ``id`` is the file name's part before the
     suffix (DeepCAD's bucket is its first 4 characters)."""
@@ -189,10 +189,10 @@ def iter_results(folder: PathLike) -> Iterator[Tuple[str, np.ndarray, np.ndarray
 
 
 # ---------------------------------------------------------------------------- split file
-def read_split(path: PathLike) -> Dict[str, List[str]]:
+def read_split(path: PathLike) -> dict[str, list[str]]:
     """The three id lists of a split file (extra keys, e.g. statistics, are ignored)."""
     try:
-        with open(path, "r") as fp:
+        with open(path) as fp:
             data = json.load(fp)
     except OSError as exc:
         raise MalformedSource(f"cannot read: {exc.strerror}", source=str(path)) from exc
@@ -210,7 +210,7 @@ def read_split(path: PathLike) -> Dict[str, List[str]]:
     return split
 
 
-def write_split(path: PathLike, split: Dict[str, List[str]]) -> None:
+def write_split(path: PathLike, split: dict[str, list[str]]) -> None:
     missing = [phase for phase in SPLIT_PHASES if phase not in split]
     if missing:
         raise ValueError(f"split lacks {missing}")

@@ -9,7 +9,8 @@ skips it), ``"failed"`` when it cannot be converted at all.
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Optional
+from collections.abc import Iterable
+from typing import Any
 
 # Largest magnitude of a length read from a cad_json file (Onshape's metres: 10 km). Beyond it a
 # value is an export glitch: quantization would clip it to the grid's edge ("ok" but wrong), and
@@ -17,7 +18,7 @@ from typing import Any, Iterable, Optional
 MAX_JSON_LENGTH = 1e4
 
 
-def _restore(cls: type, state: dict, reason: str) -> "CadError":
+def _restore(cls: type, state: dict, reason: str) -> CadError:
     error = cls.__new__(cls)
     Exception.__init__(error, reason)
     error.__dict__.update(state)
@@ -27,7 +28,7 @@ def _restore(cls: type, state: dict, reason: str) -> "CadError":
 class CadError(ValueError):
     status = "failed"
 
-    def __init__(self, reason: str, *, source: Optional[str] = None) -> None:
+    def __init__(self, reason: str, *, source: str | None = None) -> None:
         super().__init__(reason)
         self.reason = reason
         self.source = source
@@ -47,7 +48,7 @@ class LimitExceeded(CadError):
     status = "rejected"
 
     def __init__(self, limit: str, value: Any, maximum: Any, where: str = "", *,
-                 source: Optional[str] = None) -> None:
+                 source: str | None = None) -> None:
         place = f" in {where}" if where else ""
         super().__init__(f"{limit} exceeded{place}: {value} > {maximum}", source=source)
         self.limit = limit
@@ -62,7 +63,7 @@ class EmptyProgram(CadError):
 class UnsupportedEntity(CadError):
     """A curve, extent, start or operation type DeepCAD's representation has no code for."""
 
-    def __init__(self, kind: str, name: Any, where: str = "", *, source: Optional[str] = None) -> None:
+    def __init__(self, kind: str, name: Any, where: str = "", *, source: str | None = None) -> None:
         place = f" in {where}" if where else ""
         super().__init__(f"unsupported {kind}{place}: {name!r}", source=source)
         self.kind = kind
@@ -76,7 +77,7 @@ class MalformedSource(CadError):
 class InvalidVector(CadError):
     """An (N, 17) array that breaks the program grammar; ``row`` is the offending row when known."""
 
-    def __init__(self, reason: str, row: Optional[int] = None, *, source: Optional[str] = None) -> None:
+    def __init__(self, reason: str, row: int | None = None, *, source: str | None = None) -> None:
         super().__init__(reason if row is None else f"row {row}: {reason}", source=source)
         self.row = row
 

@@ -4,13 +4,22 @@ plane it lies in, where the profile sits in 3-D and how large it is, extents and
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import List
 
 import numpy as np
 
 from cadrecon.cad import quantization as Q
-from cadrecon.cad.constants import (ALL_COMMANDS, EXT_IDX, EXTENT_TYPE, EXTRUDE_OPERATIONS, JOIN, N_ARGS_SKETCH,
-                                    NEW_BODY, PAD_VAL, SOL_IDX, TWO_SIDES)
+from cadrecon.cad.constants import (
+    ALL_COMMANDS,
+    EXT_IDX,
+    EXTENT_TYPE,
+    EXTRUDE_OPERATIONS,
+    JOIN,
+    N_ARGS_SKETCH,
+    NEW_BODY,
+    PAD_VAL,
+    SOL_IDX,
+    TWO_SIDES,
+)
 from cadrecon.cad.errors import InvalidVector, LimitExceeded, MalformedSource, UnsupportedEntity, checked_lengths
 from cadrecon.cad.geometry import ExtrudeGeom, PlaneGeom
 from cadrecon.cad.plane import CoordSystem
@@ -66,7 +75,7 @@ class Extrude:
     is_quantized: bool = False
 
     @staticmethod
-    def from_dict(data: dict, extrude_id: str) -> List["Extrude"]:
+    def from_dict(data: dict, extrude_id: str) -> list[Extrude]:
         """The Extrude objects of one JSON ``ExtrudeFeature``: one per profile it extrudes.
 
         DeepCAD decomposes an n-profile extrude into n extrudes; a NewBody one becomes NewBody
@@ -123,7 +132,7 @@ class Extrude:
                 for (profile, plane, sketch_pos, sketch_size), op in zip(sketches, operations)]
 
     @staticmethod
-    def from_vector(block: np.ndarray, first_row: int) -> "Extrude":
+    def from_vector(block: np.ndarray, first_row: int) -> Extrude:
         """A validated int64 block [SOL, ..., Ext]; ``first_row`` numbers its rows in errors."""
         if block[0, 0] != SOL_IDX:
             raise InvalidVector(f"sketch-extrude block starts with {ALL_COMMANDS[block[0, 0]]}, expected SOL",
@@ -144,12 +153,12 @@ class Extrude:
         return Extrude(profile, CoordSystem.from_codes(theta, phi, gamma), operation, extent_type, e1, e2,
                        np.array([px, py, pz], dtype=np.int64), size, is_quantized=True)
 
-    def transformed(self, translation, scale) -> "Extrude":
+    def transformed(self, translation, scale) -> Extrude:
         """3-D similarity of the sketch placement and extents (the canvas profile is unchanged)."""
         return replace(self, extent_one=self.extent_one * scale, extent_two=self.extent_two * scale,
                        sketch_pos=(self.sketch_pos + translation) * scale, sketch_size=self.sketch_size * scale)
 
-    def quantized(self, where: str = "") -> "Extrude":
+    def quantized(self, where: str = "") -> Extrude:
         """Codes as DeepCAD's ``numericalize``; the sequence must be normalized first."""
         if self.is_quantized:
             return self
@@ -161,7 +170,7 @@ class Extrude:
                        int(Q.position_to_code(self.extent_two)), Q.position_to_code(self.sketch_pos),
                        int(Q.size_to_code(self.sketch_size)), is_quantized=True)
 
-    def dequantized(self) -> "Extrude":
+    def dequantized(self) -> Extrude:
         """Codes back to floats as DeepCAD's ``denumericalize`` (the profile stays on the canvas)."""
         if not self.is_quantized:
             return self

@@ -12,7 +12,6 @@ is the plane origin; a local point (u, v) is ``origin + u * x_axis + v * y_axis`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Union
 
 import numpy as np
 
@@ -38,7 +37,7 @@ class CircleGeom:
     radius: float
 
 
-CurveGeom = Union[LineGeom, ArcGeom, CircleGeom]
+CurveGeom = LineGeom | ArcGeom | CircleGeom
 
 
 @dataclass(frozen=True)
@@ -59,11 +58,11 @@ class ExtrudeGeom:
     """One sketch-extrude: the first loop is the outer boundary, every other loop a hole."""
 
     plane: PlaneGeom
-    loops: List[List[CurveGeom]]
+    loops: list[list[CurveGeom]]
     extent_one: float  # along +normal
     extent_two: float  # along -normal, used by TwoSides only
     operation: int  # constants.NEW_BODY / JOIN / CUT / INTERSECT
     extent_type: int  # constants.ONE_SIDE / SYMMETRIC / TWO_SIDES
 
 
-ProgramGeom = List[ExtrudeGeom]
+ProgramGeom = list[ExtrudeGeom]

@@ -30,23 +30,28 @@ Otherwise an unknown operation or extent type, and any null result, is a KernelE
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, List, Optional, TypeVar
+from typing import TypeVar
 
 import numpy as np
 from OCP.BRep import BRep_Tool
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse
-from OCP.BRepBuilderAPI import (BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace, BRepBuilderAPI_MakeWire,
-                                BRepBuilderAPI_WireDone)
+from OCP.BRepBuilderAPI import (
+    BRepBuilderAPI_MakeEdge,
+    BRepBuilderAPI_MakeFace,
+    BRepBuilderAPI_MakeWire,
+    BRepBuilderAPI_WireDone,
+)
 from OCP.BRepCheck import BRepCheck_Analyzer, BRepCheck_NoError
 from OCP.BRepGProp import BRepGProp
 from OCP.BRepPrimAPI import BRepPrimAPI_MakePrism
 from OCP.GC import GC_MakeArcOfCircle
+from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Vec
 from OCP.GProp import GProp_GProps
 from OCP.TopAbs import TopAbs_SOLID
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopoDS import TopoDS, TopoDS_Edge, TopoDS_Face, TopoDS_Shape, TopoDS_Wire
-from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Vec
 
 from cadrecon.cad import constants as C
 from cadrecon.cad.errors import CadError
@@ -80,7 +85,7 @@ class BuildResult:
     n_solids: int
     valid: bool  # BRepCheck_Analyzer(shape).IsValid() on the final shape
     wires_closed: bool  # every profile loop of every extrusion is a closed wire
-    reason: Optional[str] = None
+    reason: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -111,7 +116,7 @@ def _shape(what: str, call: Callable[[], ShapeT]) -> ShapeT:
     return shape
 
 
-def _nullable(what: str, call: Callable[[], ShapeT], lenient: bool) -> Optional[ShapeT]:
+def _nullable(what: str, call: Callable[[], ShapeT], lenient: bool) -> ShapeT | None:
     """``_shape``, or with ``lenient`` pythonocc's convention: a null result comes back as None."""
     if not lenient:
         return _shape(what, call)
@@ -119,7 +124,7 @@ def _nullable(what: str, call: Callable[[], ShapeT], lenient: bool) -> Optional[
     return None if shape.IsNull() else shape
 
 
-def _operand(what: str, shape: Optional[ShapeT]) -> ShapeT:
+def _operand(what: str, shape: ShapeT | None) -> ShapeT:
     """A shape passed to an OCCT call: None (a null result passed on) fails that call, as
     pythonocc's type check of the argument does."""
     if shape is None:
@@ -142,7 +147,7 @@ def _direction(vector: np.ndarray) -> gp_Dir:
     return gp_Dir(*(float(c) for c in vector))
 
 
-def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> Optional[TopoDS_Edge]:
+def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> TopoDS_Edge | None:
     """One sketch curve as an edge in 3-D; None for a zero-length line, which DeepCAD skips."""
     if isinstance(curve, LineGeom):
         if _same_point(curve.start, curve.end):
@@ -164,7 +169,7 @@ def _edge(curve: CurveGeom, plane: PlaneGeom, where: str) -> Optional[TopoDS_Edg
     raise KernelError(f"{where}: unknown curve type {type(curve).__name__}")
 
 
-def _wire(loop: List[CurveGeom], plane: PlaneGeom, where: str) -> TopoDS_Wire:
+def _wire(loop: list[CurveGeom], plane: PlaneGeom, where: str) -> TopoDS_Wire:
     """The loop's edges chained in order by ``BRepBuilderAPI_MakeWire``.
 
     Like DeepCAD, an edge that does not connect does not stop the loop (MakeWire leaves it out
@@ -200,7 +205,7 @@ def _check_finite(extrude: ExtrudeGeom, where: str) -> None:
         raise KernelError(f"{where}: non-finite coordinate or extent")
 
 
-def _face_statuses(face: TopoDS_Face) -> List[str]:
+def _face_statuses(face: TopoDS_Face) -> list[str]:
     """BRepCheck's complaints about a profile face (none when valid), e.g.
     InvalidImbricationOfWires (a hole outside the outer loop), IntersectingWires (loops that
     cross), UnorientableShape (a self-intersecting loop), BadOrientationOfSubshape (a hole wound
@@ -215,9 +220,9 @@ def _face_statuses(face: TopoDS_Face) -> List[str]:
 
 @dataclass
 class _Extrusion:
-    solid: Optional[TopoDS_Shape]  # before the boolean with the body
+    solid: TopoDS_Shape | None  # before the boolean with the body
     face: TopoDS_Face  # its profile, kept to explain an invalid result
-    open_loops: List[int]
+    open_loops: list[int]
 
 
 def _extrusion(extrude: ExtrudeGeom, where: str, lenient: bool = False) -> _Extrusion:
@@ -262,8 +267,8 @@ _BOOLEANS = {
 }
 
 
-def apply_boolean(operation: int, body: Optional[TopoDS_Shape], tool: Optional[TopoDS_Shape], where: str,
-                  lenient: bool = False) -> Optional[TopoDS_Shape]:
+def apply_boolean(operation: int, body: TopoDS_Shape | None, tool: TopoDS_Shape | None, where: str,
+                  lenient: bool = False) -> TopoDS_Shape | None:
     """``body`` combined with ``tool`` by DeepCAD's boolean of ``operation`` (a new body is a
     fuse, as in ``create_CAD``); KernelError naming ``where`` when OCCT fails. With ``lenient``
     (see the module docstring) an unknown operation leaves ``body`` as it is, and a null result
@@ -309,9 +314,9 @@ def build_solid(program: ProgramGeom, strict: bool = False, lenient: bool = Fals
     """
     if not program:
         raise KernelError("program has no extrusions")
-    problems: List[str] = []
-    extrusions: List[_Extrusion] = []
-    body: Optional[TopoDS_Shape] = None
+    problems: list[str] = []
+    extrusions: list[_Extrusion] = []
+    body: TopoDS_Shape | None = None
     for i, extrude in enumerate(program):
         where = f"extrusion {i}"
         if not lenient and extrude.operation not in _BOOLEANS:

@@ -12,17 +12,18 @@ Two tessellations matter:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any
 
 import numpy as np
 import trimesh
+from OCP.Bnd import Bnd_Box
 from OCP.BRep import BRep_Tool
 from OCP.BRepBndLib import BRepBndLib
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepTools import BRepTools
-from OCP.Bnd import Bnd_Box
 from OCP.IFSelect import IFSelect_RetDone
 from OCP.Interface import Interface_Static
 from OCP.Message import Message, Message_Gravity
@@ -52,7 +53,7 @@ class Tessellation:
 
 PROTOCOL_TESSELLATION = Tessellation(linear_deflection=0.9, angular_deflection=0.5)
 FINE_TESSELLATION = Tessellation(linear_deflection=1e-3, angular_deflection=0.1, relative=True)
-TESSELLATIONS: Dict[str, Tessellation] = {"protocol": PROTOCOL_TESSELLATION, "fine": FINE_TESSELLATION}
+TESSELLATIONS: dict[str, Tessellation] = {"protocol": PROTOCOL_TESSELLATION, "fine": FINE_TESSELLATION}
 
 
 def check_not_void(shape: TopoDS_Shape) -> None:
@@ -108,7 +109,7 @@ def tessellate(shape: TopoDS_Shape, tessellation: Tessellation = PROTOCOL_TESSEL
     return trimesh.Trimesh(vertices=np.concatenate(vertex_blocks), faces=np.concatenate(face_blocks), process=False)
 
 
-def sample_surface(shape_or_mesh: Union[TopoDS_Shape, trimesh.Trimesh], n: int, seed: int,
+def sample_surface(shape_or_mesh: TopoDS_Shape | trimesh.Trimesh, n: int, seed: int,
                    tessellation: Tessellation = PROTOCOL_TESSELLATION) -> np.ndarray:
     """``n`` points uniform over the surface area, reproducible for a given ``seed`` -> (n, 3) float64.
 
@@ -122,7 +123,7 @@ def sample_surface(shape_or_mesh: Union[TopoDS_Shape, trimesh.Trimesh], n: int, 
     return np.asarray(points, dtype=np.float64)
 
 
-def write_step(shape: TopoDS_Shape, path: Union[str, Path]) -> None:
+def write_step(shape: TopoDS_Shape, path: str | Path) -> None:
     """STEP AP214 in millimetres (cadquery's ``exportStep`` settings, without importing cadquery)."""
     writer = STEPControl_Writer()
     Interface_Static.SetCVal_s("xstep.cascade.unit", "MM")
@@ -132,7 +133,7 @@ def write_step(shape: TopoDS_Shape, path: Union[str, Path]) -> None:
         raise KernelError(f"cannot write STEP file {path}")
 
 
-def read_step(path: Union[str, Path]) -> TopoDS_Shape:
+def read_step(path: str | Path) -> TopoDS_Shape:
     """All roots of a STEP file as one shape."""
     reader = STEPControl_Reader()
     if reader.ReadFile(str(path)) != IFSelect_RetDone:
@@ -153,14 +154,14 @@ def _mesh_writer(file_type: str) -> Callable[[TopoDS_Shape, Path], None]:
     return write
 
 
-WRITERS: Dict[str, Callable[[TopoDS_Shape, Path], None]] = {
+WRITERS: dict[str, Callable[[TopoDS_Shape, Path], None]] = {
     "step": write_step,
     "stl": _mesh_writer("stl"),  # binary STL
     "ply": _mesh_writer("ply"),  # binary PLY mesh
 }
 
 
-def export_shape(shape: TopoDS_Shape, path: Union[str, Path], file_format: str | None = None) -> Path:
+def export_shape(shape: TopoDS_Shape, path: str | Path, file_format: str | None = None) -> Path:
     """Write ``shape`` as STEP, or as an STL/PLY mesh of the fine tessellation.
 
     ``file_format`` defaults to the file's suffix (step, stl, ply).
@@ -183,9 +184,9 @@ class BuildSummary:
     n_solids: int
     valid: bool
     wires_closed: bool
-    reason: Optional[str]  # None when the shape is one valid solid with closed wires
-    points: Optional[np.ndarray] = None  # (n_points, 3) float64 protocol samples
-    files: List[str] = field(default_factory=list)
+    reason: str | None  # None when the shape is one valid solid with closed wires
+    points: np.ndarray | None = None  # (n_points, 3) float64 protocol samples
+    files: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -204,10 +205,10 @@ class BuildJob:
 
     n_points: int = 2000
     seed: int = 0
-    formats: Tuple[str, ...] = ()
-    out_dir: Optional[str] = None
+    formats: tuple[str, ...] = ()
+    out_dir: str | None = None
     require_valid: bool = True
-    convert: Optional[Callable[[Any], ProgramGeom]] = None
+    convert: Callable[[Any], ProgramGeom] | None = None
 
     def __post_init__(self) -> None:
         unknown = [f for f in self.formats if f not in WRITERS]
@@ -216,7 +217,7 @@ class BuildJob:
         if self.formats and self.out_dir is None:
             raise ValueError("exporting needs an out_dir")
 
-    def __call__(self, task: Tuple[str, Any]) -> BuildSummary:
+    def __call__(self, task: tuple[str, Any]) -> BuildSummary:
         name, payload = task
         program = self.convert(payload) if self.convert is not None else payload
         built = build_solid(program)

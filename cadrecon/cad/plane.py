@@ -13,7 +13,6 @@ extrude's ``sketch_pos``, so :class:`cadrecon.cad.extrude.Extrude` holds it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Tuple
 
 import numpy as np
 
@@ -51,7 +50,7 @@ def _reference_x(theta: float, phi: float) -> np.ndarray:
     return _rotate_about_z(_rotate_about_y(np.array([1, 0, 0]), theta), phi)
 
 
-def frame_to_angles(normal: np.ndarray, x_axis: np.ndarray) -> Tuple[float, float, float]:
+def frame_to_angles(normal: np.ndarray, x_axis: np.ndarray) -> tuple[float, float, float]:
     """DeepCAD's ``polar_parameterization``."""
     theta, phi = cartesian_to_polar(normal)
     reference = _reference_x(theta, phi)
@@ -61,7 +60,7 @@ def frame_to_angles(normal: np.ndarray, x_axis: np.ndarray) -> Tuple[float, floa
     return theta, phi, gamma
 
 
-def angles_to_frame(theta: float, phi: float, gamma: float) -> Tuple[np.ndarray, np.ndarray]:
+def angles_to_frame(theta: float, phi: float, gamma: float) -> tuple[np.ndarray, np.ndarray]:
     """DeepCAD's ``polar_parameterization_inverse``: (normal, x_axis)."""
     normal = polar_to_cartesian(theta, phi)
     reference = _reference_x(theta, phi)
@@ -80,36 +79,36 @@ class CoordSystem:
     theta: float
     phi: float
     gamma: float
-    y_polar: Optional[Tuple[float, float]] = None
+    y_polar: tuple[float, float] | None = None
     is_quantized: bool = False
 
     @staticmethod
-    def from_axes(normal: np.ndarray, x_axis: np.ndarray, y_axis: Optional[np.ndarray] = None) -> "CoordSystem":
+    def from_axes(normal: np.ndarray, x_axis: np.ndarray, y_axis: np.ndarray | None = None) -> CoordSystem:
         theta, phi, gamma = frame_to_angles(normal, x_axis)
         y_polar = None if y_axis is None else tuple(cartesian_to_polar(y_axis))
         return CoordSystem(theta, phi, gamma, y_polar)
 
     @staticmethod
-    def from_codes(theta: int, phi: int, gamma: int) -> "CoordSystem":
+    def from_codes(theta: int, phi: int, gamma: int) -> CoordSystem:
         return CoordSystem(int(theta), int(phi), int(gamma), None, True)
 
     @property
-    def codes(self) -> Tuple[int, int, int]:
+    def codes(self) -> tuple[int, int, int]:
         if not self.is_quantized:
             raise ValueError("CoordSystem.codes needs a quantized plane (call quantized() first)")
         return self.theta, self.phi, self.gamma
 
-    def quantized(self) -> "CoordSystem":
+    def quantized(self) -> CoordSystem:
         theta, phi, gamma = Q.angle_to_code(np.array([self.theta, self.phi, self.gamma]))
         return CoordSystem.from_codes(theta, phi, gamma)
 
-    def dequantized(self) -> "CoordSystem":
+    def dequantized(self) -> CoordSystem:
         if not self.is_quantized:
             return self
         theta, phi, gamma = Q.code_to_angle(np.array([self.theta, self.phi, self.gamma]))
         return CoordSystem(theta, phi, gamma)
 
-    def axes(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(normal, x_axis, y_axis) as DeepCAD's ``create_CAD`` uses them."""
         plane = self.dequantized()
         normal, x_axis = angles_to_frame(plane.theta, plane.phi, plane.gamma)

@@ -9,7 +9,6 @@ neighbour distances, mean per direction, the two means summed: no sqrt, no halvi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Union
 
 import numpy as np
 import trimesh
@@ -31,7 +30,7 @@ def _as_points(points: np.ndarray, what: str) -> np.ndarray:
     return points
 
 
-def write_point_cloud(path: Union[str, Path], points: np.ndarray) -> None:
+def write_point_cloud(path: str | Path, points: np.ndarray) -> None:
     """(N, 3) points -> binary PLY of float32 vertices, byte for byte as DeepCAD's ``write_ply``."""
     points = _as_points(points, str(path)).astype("<f4")
     header = ("ply\nformat binary_little_endian 1.0\n"
@@ -42,7 +41,7 @@ def write_point_cloud(path: Union[str, Path], points: np.ndarray) -> None:
         f.write(points.tobytes())
 
 
-def read_point_cloud(path: Union[str, Path]) -> np.ndarray:
+def read_point_cloud(path: str | Path) -> np.ndarray:
     """The vertices of a PLY file -> (N, 3) float32, as DeepCAD's ``read_ply`` returns them.
 
     Any PLY trimesh reads is accepted (ASCII or binary, extra properties, a mesh's vertices).

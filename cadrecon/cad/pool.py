@@ -31,9 +31,10 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
-from typing import Any, Callable, Deque, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
+from typing import Any
 
 OK, FAILED, TIMEOUT, CRASHED = "ok", "failed", "timeout", "crashed"
 
@@ -56,7 +57,7 @@ class TaskResult:
     index: int  # position of the task in the submitted items
     status: str  # OK | FAILED (the function raised) | TIMEOUT | CRASHED (the worker died)
     value: Any = None  # the function's return value when OK
-    reason: Optional[str] = None  # why it is not OK
+    reason: str | None = None  # why it is not OK
 
     @property
     def ok(self) -> bool:
@@ -97,7 +98,7 @@ def _worker_main(conn: Connection) -> None:
         conn.send(STARTED)
         for index, item in chunk:
             try:
-                answer: Tuple[int, str, Any] = (index, OK, fn(item))
+                answer: tuple[int, str, Any] = (index, OK, fn(item))
             except Exception as exc:  # noqa: BLE001 - any error of one task is that task's result
                 answer = (index, FAILED, _error_reason(exc))
             try:
@@ -112,12 +113,12 @@ class _Worker:
         self.process = context.Process(target=_worker_main, args=(child_conn,), daemon=True)
         self.process.start()
         child_conn.close()
-        self.chunk: Deque[Tuple[int, Any]] = deque()  # tasks sent and not yet answered
+        self.chunk: deque[tuple[int, Any]] = deque()  # tasks sent and not yet answered
         self.deadline = float("inf")
         self.tasks_done = 0
         self.started = False  # the worker has loaded its current chunk
 
-    def submit(self, fn: Callable[[Any], Any], chunk: List[Tuple[int, Any]]) -> None:
+    def submit(self, fn: Callable[[Any], Any], chunk: list[tuple[int, Any]]) -> None:
         self.chunk = deque(chunk)
         self.started = False
         self.deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -140,7 +141,7 @@ class _Worker:
         self.conn.close()
 
 
-def _exit_description(exitcode: Optional[int]) -> str:
+def _exit_description(exitcode: int | None) -> str:
     if exitcode is not None and exitcode < 0:
         try:
             return f"worker killed by {signal.Signals(-exitcode).name}"
@@ -156,8 +157,8 @@ class WorkerPool:
     paths). Keep one pool for several batches to pay the worker start-up once.
     """
 
-    def __init__(self, workers: int = 2, timeout_s: float = 60.0, start_method: Optional[str] = None,
-                 preload: Sequence[str] = DEFAULT_PRELOAD, max_tasks_per_worker: Optional[int] = None) -> None:
+    def __init__(self, workers: int = 2, timeout_s: float = 60.0, start_method: str | None = None,
+                 preload: Sequence[str] = DEFAULT_PRELOAD, max_tasks_per_worker: int | None = None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         if timeout_s <= 0:
@@ -171,9 +172,9 @@ class WorkerPool:
         self.timeout_s = timeout_s
         # Recycling bounds the memory OCCT accumulates over thousands of builds.
         self.max_tasks_per_worker = max_tasks_per_worker
-        self._workers: List[_Worker] = []
+        self._workers: list[_Worker] = []
 
-    def __enter__(self) -> "WorkerPool":
+    def __enter__(self) -> WorkerPool:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -191,7 +192,7 @@ class WorkerPool:
         return fresh
 
     def imap_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any],
-                       chunk_size: Optional[int] = None) -> Iterator[TaskResult]:
+                       chunk_size: int | None = None) -> Iterator[TaskResult]:
         """Yield one TaskResult per item, in completion order (``index`` says which item)."""
         tasks = list(enumerate(items))
         if not tasks:
@@ -200,11 +201,11 @@ class WorkerPool:
             # Several chunks per worker keep the load balanced; a chunk of a few programs makes
             # the parent's round trip negligible next to the ~20-50 ms a build takes.
             chunk_size = max(1, min(8, len(tasks) // (4 * self.n_workers)))
-        queue: Deque[List[Tuple[int, Any]]] = deque(
+        queue: deque[list[tuple[int, Any]]] = deque(
             tasks[start:start + chunk_size] for start in range(0, len(tasks), chunk_size))
         while len(self._workers) < min(self.n_workers, len(queue)):
             self._workers.append(_Worker(self.context))
-        busy: Dict[Connection, _Worker] = {}
+        busy: dict[Connection, _Worker] = {}
         remaining = len(tasks)
         try:
             while remaining:
@@ -241,7 +242,7 @@ class WorkerPool:
                     worker.kill()
                 self._workers = [w for w in self._workers if w not in busy.values()]
 
-    def _collect(self, worker: _Worker) -> Tuple[List[TaskResult], Optional[Tuple[str, str]]]:
+    def _collect(self, worker: _Worker) -> tuple[list[TaskResult], tuple[str, str] | None]:
         """The answers ``worker`` has sent, and (status, reason) if it hung or died."""
         # Liveness first: a worker may answer and then die; once it is dead, the pipe holds
         # everything it ever sent.
@@ -276,7 +277,7 @@ class WorkerPool:
 
 
 def build_many(items: Sequence[Any], fn: Callable[[Any], Any], workers: int = 2, timeout_s: float = 60.0,
-               chunk_size: Optional[int] = None, **pool_options: Any) -> List[TaskResult]:
+               chunk_size: int | None = None, **pool_options: Any) -> list[TaskResult]:
     """``fn(item)`` for every item in isolated worker processes -> results in item order.
 
     A failing, hanging (``timeout_s`` per item) or crashing item gets a non-OK TaskResult; the

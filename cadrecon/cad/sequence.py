@@ -15,14 +15,13 @@ canonicalizes any other valid vector.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator, Optional
 
 import numpy as np
 
-from cadrecon.cad.constants import (ALL_COMMANDS, EOS_VEC, EXT_IDX, MAX_N_EXT, MAX_TOTAL_LEN, NORM_FACTOR,
-                                    ROW_WIDTH)
+from cadrecon.cad.constants import ALL_COMMANDS, EOS_VEC, EXT_IDX, MAX_N_EXT, MAX_TOTAL_LEN, NORM_FACTOR, ROW_WIDTH
 from cadrecon.cad.errors import CadError, EmptyProgram, InvalidVector, LimitExceeded, MalformedSource
 from cadrecon.cad.extrude import Extrude
 from cadrecon.cad.geometry import ProgramGeom
@@ -61,7 +60,7 @@ def program_rows(vec) -> np.ndarray:
 
 
 @contextmanager
-def _attributed(source: Optional[str]) -> Iterator[None]:
+def _attributed(source: str | None) -> Iterator[None]:
     """Name ``source`` in any CadError raised inside, unless it already names one."""
     try:
         yield
@@ -77,8 +76,8 @@ class CADSequence:
     ``source`` (a file name, when known) is named in the errors of every later step."""
 
     extrudes: tuple
-    bbox: Optional[np.ndarray] = None  # (2, 3)
-    source: Optional[str] = None
+    bbox: np.ndarray | None = None  # (2, 3)
+    source: str | None = None
 
     def __post_init__(self) -> None:
         if not self.extrudes:
@@ -92,7 +91,7 @@ class CADSequence:
         return all(extrude.is_quantized for extrude in self.extrudes)
 
     @staticmethod
-    def from_dict(data: dict, source: Optional[str] = None) -> "CADSequence":
+    def from_dict(data: dict, source: str | None = None) -> CADSequence:
         """A DeepCAD ``cad_json`` dict; ``source`` (a file name) is attached to any error."""
         with _attributed(source):
             try:
@@ -113,7 +112,7 @@ class CADSequence:
             return CADSequence(tuple(extrudes), bbox, source)
 
     @staticmethod
-    def from_vector(vec, source: Optional[str] = None) -> "CADSequence":
+    def from_vector(vec, source: str | None = None) -> CADSequence:
         """Decode an (N, 17) vector as DeepCAD's ``CADSequence.from_vector(vec, is_numerical=True)``.
 
         Blocks end at Ext rows and must start with SOL; rows after the last Ext are ignored, as
@@ -130,7 +129,7 @@ class CADSequence:
             extrudes = tuple(Extrude.from_vector(rows[a:b + 1], int(a)) for a, b in zip(starts, ends))
         return CADSequence(extrudes, source=source)
 
-    def normalized(self, size: float = 1.0) -> "CADSequence":
+    def normalized(self, size: float = 1.0) -> CADSequence:
         """Scale about the world origin (no centering) so that max |bbox coordinate| = 0.75 * size."""
         if self.bbox is None:
             raise ValueError("normalized() needs the JSON bounding box")
@@ -140,7 +139,7 @@ class CADSequence:
         scale = size * NORM_FACTOR / extent
         return CADSequence(tuple(e.transformed(0.0, scale) for e in self.extrudes), self.bbox * scale, self.source)
 
-    def quantized(self) -> "CADSequence":
+    def quantized(self) -> CADSequence:
         """256-level codes of every argument (DeepCAD's ``numericalize``); call on a normalized sequence."""
         with _attributed(self.source):
             extrudes = tuple(e.quantized(f"extrusion {i}") for i, e in enumerate(self.extrudes))

@@ -9,8 +9,8 @@ the outer boundary when the solid is built.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import List, Sequence
 
 import numpy as np
 
@@ -31,7 +31,7 @@ def _allclose(a: np.ndarray, b: np.ndarray) -> bool:
     return all(abs(float(p) - float(q)) <= 1e-08 + 1e-05 * abs(float(q)) for p, q in zip(a, b))
 
 
-def _canonical_curve_order(curves: Sequence[Curve]) -> List[Curve]:
+def _canonical_curve_order(curves: Sequence[Curve]) -> list[Curve]:
     """DeepCAD's ``Loop.reorder``, step for step (its tolerances and tie-breaks decide codes)."""
     curves = list(curves)
     if len(curves) <= 1:
@@ -63,11 +63,11 @@ class Loop:
     curves: tuple
 
     @staticmethod
-    def from_curves(curves: Sequence[Curve]) -> "Loop":
+    def from_curves(curves: Sequence[Curve]) -> Loop:
         return Loop(tuple(_canonical_curve_order(curves)))
 
     @staticmethod
-    def from_dict(stat: dict, where: str) -> "Loop":
+    def from_dict(stat: dict, where: str) -> Loop:
         curves = stat.get("profile_curves") if isinstance(stat, dict) else None
         if not isinstance(curves, list):
             raise MalformedSource(f"{where}: loop without a 'profile_curves' list")
@@ -76,7 +76,7 @@ class Loop:
         return Loop.from_curves([curve_from_dict(item) for item in curves])
 
     @staticmethod
-    def from_vector(rows: np.ndarray, first_row: int) -> "Loop":
+    def from_vector(rows: np.ndarray, first_row: int) -> Loop:
         """Curve rows of one loop (its SOL excluded); the first curve starts at the last one's end."""
         start = rows[-1, 1:3].copy()
         curves = []
@@ -93,22 +93,22 @@ class Loop:
     def bbox(self) -> np.ndarray:
         return _bbox_of(self.curves)
 
-    def transformed(self, translate, scale) -> "Loop":
+    def transformed(self, translate, scale) -> Loop:
         return Loop(tuple(curve.transformed(translate, scale) for curve in self.curves))
 
-    def quantized(self) -> "Loop":
+    def quantized(self) -> Loop:
         return Loop(tuple(curve.quantized() for curve in self.curves))
 
     def to_vector(self) -> np.ndarray:
         """(1 + n_curves, 17): SOL then one row per curve."""
         return np.stack([SOL_VEC.astype(np.int64)] + [curve.to_vector() for curve in self.curves], axis=0)
 
-    def to_geometry(self, translate, scale) -> List[CurveGeom]:
+    def to_geometry(self, translate, scale) -> list[CurveGeom]:
         geometry = (curve.to_geometry(translate, scale) for curve in self.curves)
         return [g for g in geometry if g is not None]
 
 
-def _canonical_loop_order(loops: Sequence[Loop]) -> List[Loop]:
+def _canonical_loop_order(loops: Sequence[Loop]) -> list[Loop]:
     if len(loops) <= 1:
         return list(loops)
     mins = np.stack([loop.bbox[0] for loop in loops], axis=0).round(6)
@@ -122,11 +122,11 @@ class Profile:
     loops: tuple
 
     @staticmethod
-    def from_loops(loops: Sequence[Loop]) -> "Profile":
+    def from_loops(loops: Sequence[Loop]) -> Profile:
         return Profile(tuple(_canonical_loop_order(loops)))
 
     @staticmethod
-    def from_dict(stat: dict, where: str) -> "Profile":
+    def from_dict(stat: dict, where: str) -> Profile:
         loops = stat.get("loops") if isinstance(stat, dict) else None
         if not isinstance(loops, list):
             raise MalformedSource(f"{where}: profile without a 'loops' list")
@@ -135,7 +135,7 @@ class Profile:
         return Profile.from_loops([Loop.from_dict(item, f"{where}, loop {j}") for j, item in enumerate(loops)])
 
     @staticmethod
-    def from_vector(rows: np.ndarray, first_row: int) -> "Profile":
+    def from_vector(rows: np.ndarray, first_row: int) -> Profile:
         """The sketch rows of one block (from its first SOL up to, without, its Ext).
 
         As DeepCAD's ``Profile.from_vector``: rows after an EOS are ignored, loops are split at SOL
@@ -165,10 +165,10 @@ class Profile:
         bbox_min, bbox_max = self.bbox
         return np.max(np.abs(np.concatenate([bbox_max - self.start, bbox_min - self.start])))
 
-    def transformed(self, translate, scale) -> "Profile":
+    def transformed(self, translate, scale) -> Profile:
         return Profile(tuple(loop.transformed(translate, scale) for loop in self.loops))
 
-    def normalized(self) -> "Profile":
+    def normalized(self) -> Profile:
         """Onto the 256 canvas: start point at (128, 128), bounding square half-width 95."""
         size = self.bbox_size
         if not size > 0:
@@ -176,7 +176,7 @@ class Profile:
         scale = Q.CANVAS_HALF_EXTENT / size
         return self.transformed(-self.start, scale).transformed(Q.CANVAS_CENTER, 1)
 
-    def quantized(self) -> "Profile":
+    def quantized(self) -> Profile:
         return Profile(tuple(loop.quantized() for loop in self.loops))
 
     def to_vector(self, where: str = "") -> np.ndarray:
@@ -190,7 +190,7 @@ class Profile:
                                     f"{where}, loop {j} (rows of SOL + curves)")
         return np.concatenate(loop_vectors, axis=0)
 
-    def to_geometry(self, sketch_size: float) -> List[List[CurveGeom]]:
+    def to_geometry(self, sketch_size: float) -> list[list[CurveGeom]]:
         """Canvas -> local coordinates relative to the start point (DeepCAD's ``denormalize``)."""
         scale = sketch_size / Q.CANVAS_HALF_EXTENT
         return [loop.to_geometry(-Q.CANVAS_CENTER, scale) for loop in self.loops]

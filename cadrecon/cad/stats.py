@@ -10,13 +10,24 @@ from __future__ import annotations
 
 import os
 from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any
 
 import numpy as np
 
-from cadrecon.cad.constants import (ALL_COMMANDS, ARC_IDX, CIRCLE_IDX, EOS_IDX, EXT_IDX, EXTENT_TYPE,
-                                    EXTRUDE_OPERATIONS, LINE_IDX, MAX_TOTAL_LEN, SOL_IDX)
+from cadrecon.cad.constants import (
+    ALL_COMMANDS,
+    ARC_IDX,
+    CIRCLE_IDX,
+    EOS_IDX,
+    EXT_IDX,
+    EXTENT_TYPE,
+    EXTRUDE_OPERATIONS,
+    LINE_IDX,
+    MAX_TOTAL_LEN,
+    SOL_IDX,
+)
 from cadrecon.cad.errors import CadError
 from cadrecon.cad.sequence import CADSequence
 
@@ -33,7 +44,7 @@ LOOP_BINS = [(str(k), k, k) for k in range(1, 6)] + [("6+", 6, 10 ** 6)]
 EXTRUSION_BINS = [(str(k), k, k) for k in range(1, 6)] + [("6-10", 6, 10)]
 
 
-def _binned(values: Iterable[int], bins: Sequence[Tuple[str, int, int]]) -> Dict[str, int]:
+def _binned(values: Iterable[int], bins: Sequence[tuple[str, int, int]]) -> dict[str, int]:
     counts = {label: 0 for label, _, _ in bins}
     for value in values:
         for label, low, high in bins:
@@ -47,7 +58,7 @@ def _mean(values: Sequence[float]) -> float:
     return float(np.mean(values)) if len(values) else float("nan")
 
 
-def program_stats(vectors: Iterable[np.ndarray]) -> Dict[str, Any]:
+def program_stats(vectors: Iterable[np.ndarray]) -> dict[str, Any]:
     """Counts and distributions over ``vectors`` (int (N, 17) programs, padded or not).
 
     Keys: ``programs``, ``invalid`` (vectors that do not decode), ``unique_programs``,
@@ -121,7 +132,7 @@ def program_stats(vectors: Iterable[np.ndarray]) -> Dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ sources
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 
 def read_vector(path: PathLike) -> np.ndarray:
@@ -134,11 +145,11 @@ def read_vector(path: PathLike) -> np.ndarray:
     return read_vector_file(path)
 
 
-def read_vectors(paths: Iterable[PathLike]) -> Tuple[List[np.ndarray], Dict[str, Dict[str, Optional[str]]]]:
+def read_vectors(paths: Iterable[PathLike]) -> tuple[list[np.ndarray], dict[str, dict[str, str | None]]]:
     """The vectors of ``paths`` and, per file that gave none, its status (rejected / failed)
     and reason, as ``cadrecon cad vectorize`` reports them."""
-    vectors: List[np.ndarray] = []
-    problems: Dict[str, Dict[str, Optional[str]]] = {}
+    vectors: list[np.ndarray] = []
+    problems: dict[str, dict[str, str | None]] = {}
     for path in paths:
         try:
             vectors.append(read_vector(path))
@@ -154,7 +165,7 @@ def _share(count: int, total: int) -> str:
     return f"{100.0 * count / total:.1f}%" if total else "-"
 
 
-def _rows(stats: Mapping[str, Any]) -> List[Tuple[str, str]]:
+def _rows(stats: Mapping[str, Any]) -> list[tuple[str, str]]:
     """(label, value) lines of one set's table column."""
     programs, curves, ext = stats["programs"], stats["curves_total"], stats["extrusions_total"]
     profiles = sum(stats["loops_hist"].values())
@@ -185,7 +196,7 @@ def _rows(stats: Mapping[str, Any]) -> List[Tuple[str, str]]:
     return rows
 
 
-def format_stats(columns: Sequence[Tuple[str, Mapping[str, Any]]], markdown: bool = False) -> str:
+def format_stats(columns: Sequence[tuple[str, Mapping[str, Any]]], markdown: bool = False) -> str:
     """A table of ``program_stats`` results, one column per (name, stats), plain text or markdown."""
     labelled = [_rows(stats) for _, stats in columns]
     labels = [label for label, _ in labelled[0]]

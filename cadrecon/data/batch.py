@@ -36,8 +36,9 @@ Code that iterates those loaders itself applies :func:`images_to_float`;
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -60,9 +61,9 @@ class ModelSample:
     extrinsics: np.ndarray  # (V, 3, 4)
     cad: np.ndarray  # (N, 17) int, ending with EOS
     points: np.ndarray  # (8096, 3)
-    meta: Dict[str, Any]
-    frames: Optional[List[int]] = None
-    depths: Optional[np.ndarray] = None  # (len(frames), H, W) float32, 0 = background; None without depth maps
+    meta: dict[str, Any]
+    frames: list[int] | None = None
+    depths: np.ndarray | None = None  # (len(frames), H, W) float32, 0 = background; None without depth maps
 
     def __post_init__(self) -> None:
         if self.frames is None:
@@ -114,7 +115,7 @@ def resize_depths(depths: np.ndarray, size: int | Sequence[int]) -> torch.Tensor
 
 
 def sample_to_item(sample: ModelSample, views: Sequence[int], image_size: int | Sequence[int],
-                   use_cameras: bool = True) -> Dict[str, Any]:
+                   use_cameras: bool = True) -> dict[str, Any]:
     """Keep ``views`` (trajectory frame indices, in the order given; each must be decoded) and
     prepare them for the model; images stay uint8 (V, h, w, 3) until :func:`images_to_float`."""
     views = list(views)
@@ -148,7 +149,7 @@ def _batch_tensor(shape: Sequence[int], dtype: torch.dtype) -> torch.Tensor:
     return out.share_memory_() if torch.utils.data.get_worker_info() is not None else out
 
 
-def collate_items(items: List[Dict[str, Any]], float_images: bool = True) -> Dict[str, Any]:
+def collate_items(items: list[dict[str, Any]], float_images: bool = True) -> dict[str, Any]:
     """Stack items into a batch (see the module docstring), padding the view axis to the
     largest view count; each tensor is written once into its batch tensor.
 
@@ -176,7 +177,7 @@ def collate_items(items: List[Dict[str, Any]], float_images: bool = True) -> Dic
         return torch.stack([item[key] for item in items],
                            out=_batch_tensor((batch_size, *first.shape), first.dtype))
 
-    batch: Dict[str, Any] = {"id": [item["id"] for item in items]}
+    batch: dict[str, Any] = {"id": [item["id"] for item in items]}
     batch["images"] = padded("images", 255)  # (B, S, H, W, 3) uint8, padded white like the renders' background
     batch["intrinsics"] = padded("intrinsics", None)
     batch["extrinsics"] = padded("extrinsics", None)
@@ -190,7 +191,7 @@ def collate_items(items: List[Dict[str, Any]], float_images: bool = True) -> Dic
     return images_to_float(batch) if float_images else batch
 
 
-def images_to_float(batch: Dict[str, Any]) -> Dict[str, Any]:
+def images_to_float(batch: dict[str, Any]) -> dict[str, Any]:
     """The loaders' uint8 (B, S, H, W, 3) images -> the model's float32 (B, S, 3, H, W) in
     [0, 1], where they are (on the GPU when called from ``on_after_batch_transfer``): one copy
     that also moves the channels first. Float images are left as they are."""

@@ -53,9 +53,10 @@ import tarfile
 import time
 import zlib
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -121,7 +122,7 @@ class BuildSettings:
 def model_seed(build_seed: int, model_id: str, purpose: str) -> int:
     """A 63-bit seed for one model and one purpose ("trajectory", "points"): the same for a
     model whatever else is built, in whichever worker, part or order."""
-    digest = hashlib.blake2b(f"{build_seed}/{purpose}/{model_id}".encode("utf-8"), digest_size=8).digest()
+    digest = hashlib.blake2b(f"{build_seed}/{purpose}/{model_id}".encode(), digest_size=8).digest()
     return int.from_bytes(digest, "big") >> 1
 
 
@@ -130,7 +131,7 @@ def model_seed(build_seed: int, model_id: str, purpose: str) -> int:
 class Shard:
     split: str
     index: int
-    models: Tuple[ModelRef, ...]
+    models: tuple[ModelRef, ...]
 
     @property
     def name(self) -> str:
@@ -141,9 +142,9 @@ class Shard:
         return f"{self.name}.tar"
 
 
-def plan_shards(models: Sequence[ModelRef], shard_size: int) -> List[Shard]:
+def plan_shards(models: Sequence[ModelRef], shard_size: int) -> list[Shard]:
     """Every shard of a build in the global order (train, validation, test; by index)."""
-    shards: List[Shard] = []
+    shards: list[Shard] = []
     for split in SPLITS:
         members = sorted((m for m in models if m.split == split), key=lambda m: m.id)
         for index, start in enumerate(range(0, len(members), shard_size)):
@@ -154,7 +155,7 @@ def plan_shards(models: Sequence[ModelRef], shard_size: int) -> List[Shard]:
     return shards
 
 
-def part_shards(shards: Sequence[Shard], parts: int, part: int) -> List[Shard]:
+def part_shards(shards: Sequence[Shard], parts: int, part: int) -> list[Shard]:
     """The shards part ``part`` of ``parts`` builds: every ``parts``-th, starting at ``part``."""
     if parts < 1 or not 0 <= part < parts:
         raise ValueError(f"part must be in 0..{parts - 1} for {parts} parts, got {part}")
@@ -168,17 +169,17 @@ class ModelOutcome:
 
     id: str
     status: str  # WRITTEN | REJECTED | FAILED
-    stage: Optional[str] = None  # where it stopped: program, solid, mesh, render, points, worker
-    reason: Optional[str] = None
-    members: Optional[List[Tuple[str, bytes]]] = None
-    renderer: Optional[str] = None  # the renderer that drew it (after any fallback)
+    stage: str | None = None  # where it stopped: program, solid, mesh, render, points, worker
+    reason: str | None = None
+    members: list[tuple[str, bytes]] | None = None
+    renderer: str | None = None  # the renderer that drew it (after any fallback)
     cpu_s: float = 0.0  # CPU time of the worker on this model (renderer threads included)
 
-    def entry(self, split: str) -> Dict[str, Any]:
+    def entry(self, split: str) -> dict[str, Any]:
         return {"id": self.id, "split": split, "stage": self.stage, "reason": self.reason}
 
 
-_PROCESS_RENDERERS: Dict[str, Any] = {}
+_PROCESS_RENDERERS: dict[str, Any] = {}
 
 
 def process_renderer(name: str) -> Any:
@@ -229,7 +230,7 @@ def encode_png(image: np.ndarray, level: int = 6) -> bytes:
 DEPTH_CODES = 65535
 
 
-def quantize_depth(depth: np.ndarray, mask: np.ndarray) -> Tuple[np.ndarray, float]:
+def quantize_depth(depth: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, float]:
     """(V, H, W) float camera z and foreground mask -> (V, H, W) uint16 codes and their scale.
 
     Foreground pixels get codes >= 1, so no surface reads as background after rounding."""
@@ -242,7 +243,7 @@ def quantize_depth(depth: np.ndarray, mask: np.ndarray) -> Tuple[np.ndarray, flo
     return codes, scale
 
 
-def render_tessellation(size: int) -> "Tessellation":
+def render_tessellation(size: int) -> Tessellation:
     """The mesh that is rendered at ``size`` px: chords within 0.5 / size model units of the
     surface, under 0.2 px whatever the resolution (the whole object, radius <= 0.75 sqrt(3),
     spans 85% of the image), and half the faces (and meshing time) of the export tessellation."""
@@ -273,7 +274,7 @@ class SampleJob:
         outcome.cpu_s = time.process_time() - started
         return outcome
 
-    def _run(self, ref: ModelRef, stages: List[str]) -> ModelOutcome:
+    def _run(self, ref: ModelRef, stages: list[str]) -> ModelOutcome:
         from cadrecon.cad.kernel import build_solid
         from cadrecon.cad.mesh import FINE_TESSELLATION, PROTOCOL_TESSELLATION, sample_surface, tessellate
         from cadrecon.render import HandheldOrbit
@@ -371,7 +372,7 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
-def _read_part_manifest(path: Path) -> Dict[str, Any]:
+def _read_part_manifest(path: Path) -> dict[str, Any]:
     """A part manifest whose fields merge_manifests uses, each of its type; BuildError naming
     ``path`` otherwise. Shard names must be ``<split>-NNNNNN``: they become file names in the
     part's folder, never a path out of it."""
@@ -398,7 +399,7 @@ def _read_part_manifest(path: Path) -> Dict[str, Any]:
     return manifest
 
 
-def _read_shard_record(path: Path) -> Dict[str, Any]:
+def _read_shard_record(path: Path) -> dict[str, Any]:
     """A shard's record with its size and hash of the right types; BuildError naming ``path``."""
     record = _read_json(path)
     if not (isinstance(record, dict) and _is_count(record.get("bytes")) and isinstance(record.get("sha256"), str)):
@@ -414,7 +415,7 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def write_shard(path: Path, samples: Iterable[Tuple[str, List[Tuple[str, bytes]]]]) -> Dict[str, Any]:
+def write_shard(path: Path, samples: Iterable[tuple[str, list[tuple[str, bytes]]]]) -> dict[str, Any]:
     """Write (key, members) samples as one tar under a temporary name, then rename it.
 
     Members carry no time stamp or owner, so the same samples always give the same bytes.
@@ -435,7 +436,7 @@ def write_shard(path: Path, samples: Iterable[Tuple[str, List[Tuple[str, bytes]]
     return info
 
 
-def _shard_is_finished(out: Path, shard: Shard) -> Optional[Dict[str, Any]]:
+def _shard_is_finished(out: Path, shard: Shard) -> dict[str, Any] | None:
     """The record of ``shard`` if its tar is there, complete and unchanged; None otherwise."""
     record_path, tar_path = out / RECORDS_DIR / f"{shard.name}.json", out / shard.file_name
     if not (record_path.is_file() and tar_path.is_file()):
@@ -461,14 +462,14 @@ def _clear_leftovers(out: Path, shard: Shard, finished: bool) -> None:
 
 
 # ---------------------------------------------------------------------------- manifests
-def summarize(build: Dict[str, Any], records: Sequence[Dict[str, Any]],
-              source_rejections: Sequence[Dict[str, Any]], plan: Dict[str, int]) -> Dict[str, Any]:
+def summarize(build: dict[str, Any], records: Sequence[dict[str, Any]],
+              source_rejections: Sequence[dict[str, Any]], plan: dict[str, int]) -> dict[str, Any]:
     """A manifest from shard records: counts per split, every rejected/failed model with its
     reason (source-level rejections included), the shards with their sizes and hashes."""
     per_split = {split: {"in": 0, WRITTEN: 0, REJECTED: 0, FAILED: 0, "shards": 0} for split in SPLITS}
-    shards: Dict[str, Any] = {}
-    rejected: List[Dict[str, Any]] = list(source_rejections)
-    failed: List[Dict[str, Any]] = []
+    shards: dict[str, Any] = {}
+    rejected: list[dict[str, Any]] = list(source_rejections)
+    failed: list[dict[str, Any]] = []
     renderers: Counter = Counter()
     for record in sorted(records, key=lambda r: (SPLITS.index(r["split"]), r["index"])):
         counts = per_split[record["split"]]
@@ -507,7 +508,7 @@ def _part_manifest_name(part: int) -> str:
     return f"manifest.part-{part}.json"
 
 
-def _check_build_record(out: Path, build: Dict[str, Any]) -> None:
+def _check_build_record(out: Path, build: dict[str, Any]) -> None:
     """A folder holds one build: a rerun (or another part) must use the same settings and source."""
     path = out / BUILD_RECORD
     if path.is_file():
@@ -524,7 +525,7 @@ def _check_build_record(out: Path, build: Dict[str, Any]) -> None:
 # -------------------------------------------------------------------------------- build
 def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings = BuildSettings(),
                  workers: int = 2, timeout_s: float = 120.0, parts: int = 1, part: int = 0,
-                 progress: bool = True) -> Dict[str, Any]:
+                 progress: bool = True) -> dict[str, Any]:
     """Build (or resume) the shards of ``source`` in ``out``; returns the manifest written.
 
     With ``parts`` > 1 only this part's shards are built and ``manifest.part-<part>.json`` is
@@ -551,8 +552,8 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
         _remove_unplanned_shards(out, shards)
 
     mine = part_shards(shards, parts, part)
-    records: Dict[str, Dict[str, Any]] = {}
-    pending: List[Shard] = []
+    records: dict[str, dict[str, Any]] = {}
+    pending: list[Shard] = []
     for shard in mine:
         record = _shard_is_finished(out, shard)
         _clear_leftovers(out, shard, finished=record is not None)
@@ -564,7 +565,7 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
         log.info("%s: %d of %d shards already complete, kept", out, len(records), len(mine))
 
     tasks = [(shard, ref) for shard in pending for ref in shard.models]
-    outcomes: Dict[str, Dict[str, ModelOutcome]] = {shard.name: {} for shard in pending}
+    outcomes: dict[str, dict[str, ModelOutcome]] = {shard.name: {} for shard in pending}
     job = SampleJob(source, settings)
     status_counts: Counter = Counter()
     cpu_s = 0.0
@@ -608,7 +609,7 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
     return manifest
 
 
-def _commit_shard(out: Path, shard: Shard, outcomes: Dict[str, ModelOutcome]) -> Dict[str, Any]:
+def _commit_shard(out: Path, shard: Shard, outcomes: dict[str, ModelOutcome]) -> dict[str, Any]:
     """Write one finished shard and then its record (the commit mark)."""
     ordered = [outcomes[ref.id] for ref in shard.models]
     written = [o for o in ordered if o.status == WRITTEN]
@@ -639,8 +640,8 @@ def _remove_unplanned_shards(out: Path, shards: Sequence[Shard]) -> None:
 
 
 # -------------------------------------------------------------------------------- merge
-def merge_manifests(folders: Sequence[str | Path], out: Optional[str | Path] = None,
-                    verify: bool = False) -> Dict[str, Any]:
+def merge_manifests(folders: Sequence[str | Path], out: str | Path | None = None,
+                    verify: bool = False) -> dict[str, Any]:
     """Join the part manifests found in ``folders`` into ``out/manifest.json``.
 
     Every part 0..P-1 of one build must be there exactly once, every planned shard present in
@@ -656,7 +657,7 @@ def merge_manifests(folders: Sequence[str | Path], out: Optional[str | Path] = N
         out = folders[0]
     out = Path(out)
 
-    parts: Dict[int, Tuple[Path, Dict[str, Any]]] = {}
+    parts: dict[int, tuple[Path, dict[str, Any]]] = {}
     for folder in dict.fromkeys(f.resolve() for f in folders):
         found = sorted(folder.glob("manifest.part-*.json"))
         if not found:
@@ -680,7 +681,7 @@ def merge_manifests(folders: Sequence[str | Path], out: Optional[str | Path] = N
 
     plan = first["plan"]
     planned = {f"{split}-{i:06d}" for split in SPLITS for i in range(plan.get(split, 0))}
-    owner: Dict[str, int] = {}
+    owner: dict[str, int] = {}
     for index, (folder, manifest) in sorted(parts.items()):
         for name in manifest["shards"]:
             if name in owner:

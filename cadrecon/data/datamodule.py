@@ -8,7 +8,8 @@ How the shards are divided between ranks and workers, and why, is in :mod:`cadre
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import lightning.pytorch as pl
 import numpy as np
@@ -42,7 +43,7 @@ class TrainStream(IterableDataset):
     """
 
     def __init__(self, reader: ShardReader, batches_per_rank: int, batch_size: int,
-                 views: Tuple[int, int], image_size: int, use_cameras: bool,
+                 views: tuple[int, int], image_size: int, use_cameras: bool,
                  shuffle_buffer: int, seed: int, rank: int = 0, world: int = 1) -> None:
         self.reader, self.batches_per_rank, self.batch_size = reader, batches_per_rank, batch_size
         self.views, self.image_size, self.use_cameras = views, image_size, use_cameras
@@ -64,15 +65,15 @@ class TrainStream(IterableDataset):
         worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
         return range(worker, self.batches_per_rank, workers)
 
-    def __iter__(self) -> Iterator[Dict[str, Any]]:
+    def __iter__(self) -> Iterator[dict[str, Any]]:
         # read the position now: a generator body would only run at the first next()
         return self._batches(self.epoch, self.skip_batches)
 
-    def _batches(self, epoch: int, skip_batches: int) -> Iterator[Dict[str, Any]]:
+    def _batches(self, epoch: int, skip_batches: int) -> Iterator[dict[str, Any]]:
         slot = current_reader_slot(self.rank, self.world)
         rng = np.random.default_rng([self.seed, epoch, slot.index, 1])
         stream = self.reader.train_samples(slot, self.seed, epoch)
-        buffer: List[Dict[str, Any]] = []
+        buffer: list[dict[str, Any]] = []
         lo, hi = self.views
         for batch_number in self._my_batches():
             replay = batch_number < skip_batches
@@ -109,13 +110,13 @@ class EpochLoader(DataLoader):
     """
 
     def __init__(self, dataset: TrainStream, first_epoch: int = 0,
-                 resume_position: Callable[[], Dict[str, int]] = dict, **kwargs: Any) -> None:
+                 resume_position: Callable[[], dict[str, int]] = dict, **kwargs: Any) -> None:
         # Its own generator: creating an iterator draws a base seed, which from the global RNG
         # would shift every dropout mask after a resume (the loader is iterated at a different
         # point of the RNG stream than in the uninterrupted run).
         kwargs.setdefault("generator", torch.Generator().manual_seed(dataset.seed))
         super().__init__(dataset, batch_size=None, **kwargs)
-        self._next_epoch: Optional[int] = None
+        self._next_epoch: int | None = None
         self._first_epoch, self._resume_position = first_epoch, resume_position
 
     def __iter__(self):
@@ -138,7 +139,7 @@ class EvalStream(IterableDataset):
     """Every sample of a split exactly once across ranks/workers, views chosen by a policy."""
 
     def __init__(self, reader: ShardReader, batch_size: int, n_views: int, image_size: int,
-                 use_cameras: bool, selection: str, selection_kwargs: Dict[str, Any],
+                 use_cameras: bool, selection: str, selection_kwargs: dict[str, Any],
                  rank: int = 0, world: int = 1) -> None:
         self.reader, self.batch_size, self.n_views = reader, batch_size, n_views
         self.image_size, self.use_cameras = image_size, use_cameras
@@ -149,8 +150,8 @@ class EvalStream(IterableDataset):
     def skipped(self):
         return self.reader.skipped
 
-    def __iter__(self) -> Iterator[Dict[str, Any]]:
-        from cadrecon.selection import build_policy, ViewCandidates
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        from cadrecon.selection import ViewCandidates, build_policy
 
         policy = build_policy({"name": self.selection, **self.selection_kwargs})
         items = []
@@ -198,9 +199,9 @@ class ShardDataModule(pl.LightningDataModule):
     """
 
     def __init__(self, root: str = "data/shards", batch_size: int = 4, num_workers: int = 0,
-                 image_size: int = 224, train_views: Tuple[int, int] = (2, 8),
+                 image_size: int = 224, train_views: tuple[int, int] = (2, 8),
                  eval_views: int = 8, selection: str = "gad",
-                 selection_kwargs: Optional[Dict[str, Any]] = None, use_cameras: bool = True,
+                 selection_kwargs: dict[str, Any] | None = None, use_cameras: bool = True,
                  shuffle_buffer: int = 64, seed: int = 0, lenient: bool = False,
                  verify_checksums: bool = True, remote_timeout: float = 30.0, remote_retries: int = 2) -> None:
         super().__init__()
@@ -220,10 +221,10 @@ class ShardDataModule(pl.LightningDataModule):
         self.root = str(root)
         self.remote = RemoteOptions(float(remote_timeout), int(remote_retries))
         self.selection_kwargs = dict(selection_kwargs or {})
-        self._resume_position: Dict[str, int] = {}
-        self._streams: Dict[str, TrainStream | EvalStream] = {}
+        self._resume_position: dict[str, int] = {}
+        self._streams: dict[str, TrainStream | EvalStream] = {}
 
-    def _rank_world(self) -> Tuple[int, int]:
+    def _rank_world(self) -> tuple[int, int]:
         """(global rank, world size): the trainer's when attached, else torch.distributed's."""
         trainer = getattr(self, "trainer", None)
         return (trainer.global_rank, trainer.world_size) if trainer is not None else distributed_rank_world()
@@ -260,7 +261,7 @@ class ShardDataModule(pl.LightningDataModule):
         return EpochLoader(self.train_stream(), trainer.current_epoch if trainer is not None else 0,
                            self._take_resume_position, num_workers=self.hparams.num_workers)
 
-    def _take_resume_position(self) -> Dict[str, int]:
+    def _take_resume_position(self) -> dict[str, int]:
         position, self._resume_position = self._resume_position, {}
         return position
 
@@ -277,11 +278,11 @@ class ShardDataModule(pl.LightningDataModule):
     def predict_dataloader(self) -> DataLoader:
         return self.eval_dataloader("test")
 
-    def on_after_batch_transfer(self, batch: Dict[str, Any], dataloader_idx: int) -> Dict[str, Any]:
+    def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
         """The loaders' uint8 images -> float32 in [0, 1], on the device (see :mod:`cadrecon.data.batch`)."""
         return images_to_float(batch)
 
-    def skipped_shards(self) -> Dict[str, List[str]]:
+    def skipped_shards(self) -> dict[str, list[str]]:
         """Lenient mode: the damaged shards this rank's loaders skipped, per split."""
         return {split: stream.skipped.names for split, stream in self._streams.items()}
 
@@ -289,12 +290,12 @@ class ShardDataModule(pl.LightningDataModule):
     # with the very next batch instead of restarting the epoch. ``processed`` counts batches
     # whose training step ran: a checkpoint saved in on_train_batch_end already counts its
     # batch there (``completed`` does not yet).
-    def state_dict(self) -> Dict[str, Any]:
+    def state_dict(self) -> dict[str, Any]:
         trainer = getattr(self, "trainer", None)
         if trainer is None:
             return {}
         progress = trainer.fit_loop.epoch_loop.batch_progress.current
         return {"epoch": trainer.current_epoch, "batches_done": int(progress.processed)}
 
-    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self._resume_position = dict(state_dict)

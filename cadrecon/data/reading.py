@@ -42,9 +42,10 @@ import os
 import re
 import struct
 import subprocess
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence
+from typing import Any
 from urllib.parse import urlparse
 from urllib.request import url2pathname
 
@@ -147,7 +148,7 @@ def _close(stream: Any) -> None:
         stream.close()
 
 
-def _stream_failure(stream: Any, wait_s: Optional[float] = None) -> Optional[str]:
+def _stream_failure(stream: Any, wait_s: float | None = None) -> str | None:
     """Why a pipe's command failed (its exit status and curl's own message), None if it did not
     or is still running after ``wait_s`` (default: the stream's timeout)."""
     if not isinstance(stream, Pipe):
@@ -200,8 +201,8 @@ class ShardLocation:
     root: str
     prefix: str
     suffix: str = ""
-    selected: Optional[frozenset] = None
-    local_dir: Optional[Path] = None
+    selected: frozenset | None = None
+    local_dir: Path | None = None
 
     def url(self, name: str) -> str:
         return f"{self.prefix}{name}.tar{self.suffix}"
@@ -211,7 +212,7 @@ class ShardLocation:
         return f"{self.prefix}{MANIFEST}{self.suffix}"
 
 
-def _local_path(text: str) -> Optional[Path]:
+def _local_path(text: str) -> Path | None:
     """The local path of a plain path or ``file:`` URL; None for a remote URL or command."""
     if text.startswith("file:"):
         return Path(url2pathname(urlparse(text).path))
@@ -254,7 +255,7 @@ def shard_location(root: str | Path) -> ShardLocation:
 
 
 # ------------------------------------------------------------------------------ manifest
-def read_manifest(root: str | Path | ShardLocation, remote: RemoteOptions = RemoteOptions()) -> Dict[str, Any]:
+def read_manifest(root: str | Path | ShardLocation, remote: RemoteOptions = RemoteOptions()) -> dict[str, Any]:
     """The ``manifest.json`` written by ``cadrecon data build`` (or merge), checked for shape."""
     location = root if isinstance(root, ShardLocation) else shard_location(root)
     where = location.manifest_url
@@ -297,15 +298,15 @@ class SplitShards:
     split: str
     urls: tuple[str, ...]
     expected: tuple[int, ...]
-    sha256: tuple[Optional[str], ...] = ()
-    local_paths: tuple[Optional[Path], ...] = ()
+    sha256: tuple[str | None, ...] = ()
+    local_paths: tuple[Path | None, ...] = ()
 
     @property
     def total(self) -> int:
         return sum(self.expected)
 
     @classmethod
-    def from_manifest(cls, root: str | Path, split: str, remote: RemoteOptions = RemoteOptions()) -> "SplitShards":
+    def from_manifest(cls, root: str | Path, split: str, remote: RemoteOptions = RemoteOptions()) -> SplitShards:
         """The split's non-empty shards, in name order; a listed local shard that is not on disk
         (or a pattern's shard the manifest does not list) is an error: a half-copied dataset
         should not train silently on less."""
@@ -348,7 +349,7 @@ class ShardFlags:
         return bool(self._flags[index])
 
     @property
-    def names(self) -> List[str]:
+    def names(self) -> list[str]:
         return [name for i, name in enumerate(self.shards) if self._flags[i]]
 
     @property
@@ -357,8 +358,8 @@ class ShardFlags:
 
 
 # ---------------------------------------------------------------------------- one shard
-def iter_shard_samples(url: str, expected: Optional[int] = None,
-                       remote: RemoteOptions = RemoteOptions()) -> Iterator[Dict[str, Any]]:
+def iter_shard_samples(url: str, expected: int | None = None,
+                       remote: RemoteOptions = RemoteOptions()) -> Iterator[dict[str, Any]]:
     """The raw samples (``{"__key__", "__url__", member suffix: bytes}``) of one shard, read by
     webdataset's tar stages; raises ShardError naming the shard when it cannot be opened or
     read, when a sample's members are not contiguous or one appears twice, or when the sample
@@ -396,7 +397,7 @@ def iter_shard_samples(url: str, expected: Optional[int] = None,
 
 
 # ------------------------------------------------------------------------------ decoding
-def frame_count(raw: Dict[str, Any]) -> int:
+def frame_count(raw: dict[str, Any]) -> int:
     """The number of frames of a raw sample (``000.png`` ... ), checked to be contiguous."""
     frames = sorted(k for k in raw if k.endswith(".png") and k[:-4].isdigit())
     if frames != [f"{i:03d}.png" for i in range(len(frames))] or not frames:
@@ -408,7 +409,7 @@ def frame_count(raw: Dict[str, Any]) -> int:
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def _inflate_unfiltered_png(data: bytes) -> Optional[np.ndarray]:
+def _inflate_unfiltered_png(data: bytes) -> np.ndarray | None:
     """The pixels of a PNG as the builder writes them (8-bit RGB, not interlaced, every row
     unfiltered), inflated directly by ISA-L (zlib's format at 2.4x zlib's speed here) into a buffer
     of the known size: a tenth of Pillow's time. None for any other PNG.
@@ -443,7 +444,7 @@ def _inflate_unfiltered_png(data: bytes) -> Optional[np.ndarray]:
     return rows[:, 1:].reshape(height, width, 3)
 
 
-def decode_png_member(key: str, data: bytes) -> Optional[np.ndarray]:
+def decode_png_member(key: str, data: bytes) -> np.ndarray | None:
     """webdataset decoder handler of a sample's PNG members (``key`` is ".000.png" etc.):
     a frame -> (H, W, 3) uint8 (the fast path, else Pillow); a depth map -> (H, W) uint16."""
     if not key.endswith(".png"):
@@ -466,7 +467,7 @@ def decode_png_member(key: str, data: bytes) -> Optional[np.ndarray]:
 MEMBER_DECODER = autodecode.Decoder([decode_png_member])
 
 
-def _check_sample_arrays(arrays: Dict[str, np.ndarray], n_frames: int, where: str) -> None:
+def _check_sample_arrays(arrays: dict[str, np.ndarray], n_frames: int, where: str) -> None:
     """Raise ShardError unless every array has the dtype, shape, finite values and code ranges
     DESIGN.md §3 fixes (the model indexes embeddings and losses with the codes)."""
     def bad(name: str, problem: str) -> ShardError:
@@ -498,7 +499,7 @@ def _check_sample_arrays(arrays: Dict[str, np.ndarray], n_frames: int, where: st
             raise bad(name, "holds NaN or infinity")
 
 
-def depth_scale(meta: Dict[str, Any], where: str) -> float:
+def depth_scale(meta: dict[str, Any], where: str) -> float:
     """World units per depth count from ``meta.json``'s ``{"depth": {"encoding": "png16", "scale"}}``."""
     depth = meta.get("depth")
     if not isinstance(depth, dict) or depth.get("encoding") != "png16":
@@ -510,7 +511,7 @@ def depth_scale(meta: Dict[str, Any], where: str) -> float:
     return float(scale)
 
 
-def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None, depth: bool = True) -> ModelSample:
+def decode_sample(raw: dict[str, Any], frames: Sequence[int] | None = None, depth: bool = True) -> ModelSample:
     """Decode one raw sample, PNG-decoding only the ``frames`` asked for (all by default), and
     their depth maps when the sample has them (and ``depth``). Every array is checked; raises
     ShardError naming the shard and sample."""
@@ -550,7 +551,7 @@ def decode_sample(raw: Dict[str, Any], frames: Optional[Sequence[int]] = None, d
                        frames=frames, depths=depths)
 
 
-def decode_depths(raw: Dict[str, Any], frames: Sequence[int]) -> Optional[np.ndarray]:
+def decode_depths(raw: dict[str, Any], frames: Sequence[int]) -> np.ndarray | None:
     """(len(frames), H, W) float32 depth of ``frames`` in world units (0 = background), None for
     a sample without depth maps; for a sample decoded without them (``decode_sample(depth=False)``)."""
     if not any(k.endswith(DEPTH_SUFFIX) for k in raw):
@@ -599,7 +600,7 @@ class ShardReader:
             raise ShardError(f"shard {path} does not match its SHA-256 in the manifest (altered or damaged)")
         self.verified.mark(index)
 
-    def read(self, index: int, damaged: Optional[set] = None) -> Iterator[Dict[str, Any]]:
+    def read(self, index: int, damaged: set | None = None) -> Iterator[dict[str, Any]]:
         """The raw samples of shard ``index``. In lenient mode a damaged shard ends early: it is
         recorded in ``skipped`` (and its index added to ``damaged``) instead of raising."""
         try:
@@ -615,8 +616,8 @@ class ShardReader:
             if damaged is not None:
                 damaged.add(index)
 
-    def decode(self, raw: Dict[str, Any], frames: Optional[Sequence[int]] = None,
-               depth: bool = True) -> Optional[ModelSample]:
+    def decode(self, raw: dict[str, Any], frames: Sequence[int] | None = None,
+               depth: bool = True) -> ModelSample | None:
         """:func:`decode_sample`, or in lenient mode None for a damaged sample (its shard recorded)."""
         try:
             return decode_sample(raw, frames, depth)
@@ -626,7 +627,7 @@ class ShardReader:
             self.skipped.mark(raw["__shard__"])
             return None
 
-    def keep_frames(self, raw: Dict[str, Any], sample: ModelSample, frames: Sequence[int]) -> Optional[ModelSample]:
+    def keep_frames(self, raw: dict[str, Any], sample: ModelSample, frames: Sequence[int]) -> ModelSample | None:
         """``sample`` reduced to ``frames`` with their depth maps when the shard has them (an
         evaluation decodes every frame for its view policy, then the depth of the chosen ones);
         in lenient mode None for a damaged depth map."""
@@ -641,7 +642,7 @@ class ShardReader:
         rows = [sample.frames.index(f) for f in frames]
         return dataclasses.replace(sample, images=sample.images[rows], frames=frames, depths=depths)
 
-    def eval_samples(self, slot: ReaderSlot = ReaderSlot()) -> Iterator[Dict[str, Any]]:
+    def eval_samples(self, slot: ReaderSlot = ReaderSlot()) -> Iterator[dict[str, Any]]:
         """Every sample of the split exactly once across all slots (see the module docstring)."""
         index = 0
         for shard_index in range(len(self.shards.urls)):
@@ -650,7 +651,7 @@ class ShardReader:
                     yield raw
                 index += 1
 
-    def train_samples(self, slot: ReaderSlot, seed: int, epoch: int) -> Iterator[Dict[str, Any]]:
+    def train_samples(self, slot: ReaderSlot, seed: int, epoch: int) -> Iterator[dict[str, Any]]:
         """An endless, seeded stream over this slot's part of the training shards in ``epoch``."""
         n_shards = len(self.shards.urls)
         if not n_shards:
@@ -685,6 +686,6 @@ class ShardReader:
                 keep_all, by_shard, mine = True, False, order
 
 
-def iter_split_samples(root: str | Path, split: str) -> Iterator[Dict[str, Any]]:
+def iter_split_samples(root: str | Path, split: str) -> Iterator[dict[str, Any]]:
     """Every raw sample of ``split`` in shard order (counts and checksums checked)."""
     return ShardReader(SplitShards.from_manifest(root, split)).eval_samples()

@@ -10,14 +10,14 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Union
+from typing import Any
 
 import numpy as np
 
 from cadrecon.eval.deepcad import ResultFolderError, read_result_folder
 
-PathLike = Union[str, Path]
-Report = Dict[str, Any]
+PathLike = str | Path
+Report = dict[str, Any]
 GT_MESH_SUFFIX = ".stl"
 
 
@@ -25,11 +25,11 @@ def gt_mesh_path(gt_mesh: PathLike, shape_id: str) -> Path:
     return Path(gt_mesh) / f"{shape_id}{GT_MESH_SUFFIX}"
 
 
-def _finite_or_none(value: float) -> Optional[float]:
+def _finite_or_none(value: float) -> float | None:
     return None if value is None or math.isnan(value) else float(value)
 
 
-def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: Optional[int] = None, seed: int = 0,
+def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: int | None = None, seed: int = 0,
                       workers: int = 2, timeout_s: float = 60.0, strict: bool = False,
                       progress: bool = True) -> Report:
     """The protocol on one result folder -> a JSON-ready dict.
@@ -80,7 +80,7 @@ def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: Optiona
     }
 
 
-def write_gt_meshes(results: PathLike, out_dir: PathLike) -> List[str]:
+def write_gt_meshes(results: PathLike, out_dir: PathLike) -> list[str]:
     """``out_dir/<id>.stl`` for every result file: its ``gt_vec`` built by the strict decoder, as
     a merged mesh in the unit cube (what :func:`evaluate_cadrille` reads). Returns the ids whose
     GT program does not build (no file is written for them)."""
@@ -100,7 +100,7 @@ def write_gt_meshes(results: PathLike, out_dir: PathLike) -> List[str]:
 
 
 def format_report(report: Report) -> str:
-    def number(value: Optional[float], scale: float, digits: int) -> str:
+    def number(value: float | None, scale: float, digits: int) -> str:
         return "n/a" if value is None else f"{value * scale:.{digits}f}"
 
     return "\n".join([

@@ -6,14 +6,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any
 
 from cadrecon.cad.constants import N_POINTS_EVAL
 from cadrecon.errors import check_output_dir, check_output_file, strict_json_value
 
 
-def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = None, workers: int = 2,
-            seed: int = 0, timeout: float = 60.0, points: int = N_POINTS_EVAL, strict: bool = False) -> Dict[str, Any]:
+def deepcad(results: str, gt_pc: str | None = None, output: str | None = None, workers: int = 2,
+            seed: int = 0, timeout: float = 60.0, points: int = N_POINTS_EVAL, strict: bool = False) -> dict[str, Any]:
     """DeepCAD's autoencoding protocol on a result folder of ``<id>_vec.h5`` files.
 
     ACC_cmd and ACC_param always (``evaluate_ae_acc.py``); with GT_PC, a root of GT point clouds
@@ -35,7 +35,7 @@ def deepcad(results: str, gt_pc: Optional[str] = None, output: Optional[str] = N
     return report
 
 
-def _write(report: Dict[str, Any], summary: str, output: Optional[str]) -> None:
+def _write(report: dict[str, Any], summary: str, output: str | None) -> None:
     """The JSON to OUTPUT and the summary to stdout, or without OUTPUT the JSON to stdout and
     the summary to stderr."""
     text = json.dumps(strict_json_value(report), indent=2, allow_nan=False)
@@ -49,8 +49,8 @@ def _write(report: Dict[str, Any], summary: str, output: Optional[str]) -> None:
     print(f"-> {path}")
 
 
-def cadrille(results: str, gt_mesh: str, output: Optional[str] = None, workers: int = 2, seed: int = 0,
-             timeout: float = 60.0, points: Optional[int] = None, strict: bool = False) -> Dict[str, Any]:
+def cadrille(results: str, gt_mesh: str, output: str | None = None, workers: int = 2, seed: int = 0,
+             timeout: float = 60.0, points: int | None = None, strict: bool = False) -> dict[str, Any]:
     """The cadrille protocol (cadrille, CAD-Recode): IoU and the 8192-point unit-cube Chamfer
     distance of each prediction against GT_MESH/<id>.stl, and the invalid ratio.
 

@@ -20,7 +20,7 @@ import logging
 import math
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any
 
 import numpy as np
 
@@ -28,8 +28,8 @@ from cadrecon.cad.constants import ALL_COMMANDS, ARG_NAMES, CMD_ARGS_MASK, N_POI
 
 log = logging.getLogger(__name__)
 
-PathLike = Union[str, Path]
-Report = Dict[str, Any]
+PathLike = str | Path
+Report = dict[str, Any]
 
 # How many shapes one accuracy update takes: padding cost stays small, Python overhead too.
 _ACC_CHUNK = 256
@@ -45,7 +45,7 @@ def gt_cloud_path(pc_root: PathLike, shape_id: str) -> Path:
     return Path(pc_root) / data_id[:4] / f"{data_id}.ply"
 
 
-def read_result_folder(results: PathLike) -> Tuple[List[str], List[np.ndarray], List[np.ndarray]]:
+def read_result_folder(results: PathLike) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
     """(ids, out_vecs, gt_vecs) of every ``<id>_vec.h5`` in ``results``; ResultFolderError for a
     missing or empty folder, MalformedSource naming the file for one that cannot be read (no
     ``out_vec``, not HDF5)."""
@@ -64,12 +64,12 @@ def read_result_folder(results: PathLike) -> Tuple[List[str], List[np.ndarray], 
     return ids, out_vecs, gt_vecs
 
 
-def _finite_or_none(value: float) -> Optional[float]:
+def _finite_or_none(value: float) -> float | None:
     """JSON has no NaN: an undefined value (e.g. ACC_param with an empty shape) becomes null."""
     return None if value is None or math.isnan(value) else float(value)
 
 
-def _accuracy(out_vecs: List[np.ndarray], gt_vecs: List[np.ndarray]) -> Report:
+def _accuracy(out_vecs: list[np.ndarray], gt_vecs: list[np.ndarray]) -> Report:
     from cadrecon.metrics.accuracy import (
         CommandAccuracy,
         CommandBreakdown,
@@ -102,7 +102,7 @@ def _accuracy(out_vecs: List[np.ndarray], gt_vecs: List[np.ndarray]) -> Report:
     }
 
 
-def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *, n_points: int, seed: int,
+def _reconstruction(ids: list[str], out_vecs: list[np.ndarray], pc_root: Path, *, n_points: int, seed: int,
                     workers: int, timeout_s: float, progress: bool, strict: bool) -> Report:
     import torch
     from tqdm import tqdm
@@ -144,7 +144,7 @@ def _reconstruction(ids: List[str], out_vecs: List[np.ndarray], pc_root: Path, *
     }
 
 
-def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_points: int = N_POINTS_EVAL,
+def evaluate_results(results: PathLike, gt_pc: PathLike | None = None, *, n_points: int = N_POINTS_EVAL,
                      seed: int = 0, workers: int = 2, timeout_s: float = 60.0, progress: bool = True,
                      strict: bool = False) -> Report:
     """The protocol on one result folder -> a JSON-ready dict.
@@ -174,7 +174,7 @@ def evaluate_results(results: PathLike, gt_pc: Optional[PathLike] = None, *, n_p
 def format_report(report: Report) -> str:
     """The human-readable form: the headline numbers, Chamfer distances also x10^3, the tables."""
 
-    def number(value: Optional[float], scale: float = 1.0, digits: int = 4) -> str:
+    def number(value: float | None, scale: float = 1.0, digits: int = 4) -> str:
         return "n/a" if value is None else f"{value * scale:.{digits}f}"
 
     lines = [f"DeepCAD protocol on {report['results']} ({report['n']} shapes, {report['decoding']} decoding)",
@@ -191,6 +191,7 @@ def format_report(report: Report) -> str:
             lines.append(f"  CD {label:<13} {shown}")
         lines.append(f"  invalid ratio {number(report['invalid_ratio'], 100, 2)} % "
                      f"({report['n_invalid']} of {report['n']})")
-    lines.append("  per primitive: " + ", ".join(f"{k} {number(v, 100, 1)}" for k, v in report["per_primitive"].items()))
+    primitives = report["per_primitive"].items()
+    lines.append("  per primitive: " + ", ".join(f"{k} {number(v, 100, 1)}" for k, v in primitives))
     lines.append("  per command:   " + ", ".join(f"{k} {number(v, 100, 1)}" for k, v in report["per_command"].items()))
     return "\n".join(lines)

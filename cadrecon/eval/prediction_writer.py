@@ -13,8 +13,9 @@ Every rank writes the shapes of its own batches (one file per shape), so DDP nee
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any
 
 import numpy as np
 from lightning.pytorch.callbacks import BasePredictionWriter
@@ -44,7 +45,7 @@ class DeepCADResultWriter(BasePredictionWriter):
         self.output_dir = Path(output_dir)
 
     def write_on_batch_end(self, trainer, pl_module, prediction: Mapping[str, Any],
-                           batch_indices: Optional[Sequence[int]], batch: Mapping[str, Any], batch_idx: int,
+                           batch_indices: Sequence[int] | None, batch: Mapping[str, Any], batch_idx: int,
                            dataloader_idx: int = 0) -> None:
         from cadrecon.cad.deepcad_io import write_result
 

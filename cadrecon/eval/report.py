@@ -7,9 +7,9 @@ import base64
 import html
 import io
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -37,7 +37,7 @@ METRIC_FORMATS = {
 }
 
 
-def format_metric(key: str, value: Optional[float | str]) -> str:
+def format_metric(key: str, value: float | str | None) -> str:
     """A cell: numbers by ``METRIC_FORMATS``; text (a cell formatted by its table) as it is."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
@@ -67,13 +67,13 @@ class Table:
     """
 
     title: str
-    rows: Dict[str, Dict[str, Optional[float | str]]]
+    rows: dict[str, dict[str, float | str | None]]
     columns: Sequence[str]
     note: str = ""
-    column_labels: Dict[str, str] = field(default_factory=dict)
-    sections: Dict[str, str] = field(default_factory=dict)
-    row_classes: Dict[str, str] = field(default_factory=dict)
-    figure: Optional[Figure] = None
+    column_labels: dict[str, str] = field(default_factory=dict)
+    sections: dict[str, str] = field(default_factory=dict)
+    row_classes: dict[str, str] = field(default_factory=dict)
+    figure: Figure | None = None
 
     def header(self, column: str) -> str:
         return self.column_labels.get(column) or METRIC_FORMATS.get(column, (column,))[0]
@@ -84,10 +84,10 @@ class GalleryItem:
     """One reconstruction: the input views (with their aggregator weights) and renders."""
 
     title: str
-    views: List[np.ndarray]  # (H, W, 3) uint8 each
-    view_captions: List[str]
-    prediction: Optional[np.ndarray]  # (H, W, 3) uint8 render of the predicted solid, None if invalid
-    ground_truth: Optional[np.ndarray]  # (H, W, 3) uint8 render of the GT solid, None if it did not build
+    views: list[np.ndarray]  # (H, W, 3) uint8 each
+    view_captions: list[str]
+    prediction: np.ndarray | None  # (H, W, 3) uint8 render of the predicted solid, None if invalid
+    ground_truth: np.ndarray | None  # (H, W, 3) uint8 render of the GT solid, None if it did not build
     caption: str = ""
 
 
@@ -95,9 +95,9 @@ class GalleryItem:
 class Report:
     title: str
     intro: str = ""
-    tables: List[Table] = field(default_factory=list)
-    gallery: List[GalleryItem] = field(default_factory=list)
-    appendix: Dict[str, str] = field(default_factory=dict)  # heading -> preformatted text
+    tables: list[Table] = field(default_factory=list)
+    gallery: list[GalleryItem] = field(default_factory=list)
+    appendix: dict[str, str] = field(default_factory=dict)  # heading -> preformatted text
 
 
 def _png_bytes(image: np.ndarray) -> bytes:
@@ -108,7 +108,7 @@ def _png_bytes(image: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def _markdown_table(table: Table) -> List[str]:
+def _markdown_table(table: Table) -> list[str]:
     header = [table.header(c) for c in table.columns]
     lines = [f"### {table.title}", "", "| | " + " | ".join(header) + " |",
              "|---|" + "---|" * len(header)]
@@ -138,7 +138,7 @@ def _html_table(table: Table) -> str:
     return f"<h2>{html.escape(table.title)}</h2><table><tr><th></th>{cells}</tr>{''.join(rows)}</table>"
 
 
-def write_report(report: Report, out: str | Path) -> Dict[str, Path]:
+def write_report(report: Report, out: str | Path) -> dict[str, Path]:
     """Write ``report.md`` (images beside it in ``images/``) and a self-contained ``report.html``."""
     out = Path(out)
     images_dir = out / "images"

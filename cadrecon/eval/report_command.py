@@ -16,8 +16,9 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any
 
 from cadrecon.eval.report import Figure, Report, Table, write_report
 from cadrecon.eval.runs import SweepDirError, load_sweep, write_json
@@ -28,7 +29,7 @@ log = logging.getLogger("cadrecon.report")
 SWEEP_TABLE_KEYS = ("ablation", "scale", "gallery")  # what sweep.json adds to a table section
 
 
-def _filled_tables(sweeps: Dict[str, Dict[str, Any]]) -> List[FilledTable]:
+def _filled_tables(sweeps: dict[str, dict[str, Any]]) -> list[FilledTable]:
     filled = []
     for source, sweep in sweeps.items():
         for name, section in sweep["tables"].items():
@@ -39,8 +40,8 @@ def _filled_tables(sweeps: Dict[str, Dict[str, Any]]) -> List[FilledTable]:
     return filled
 
 
-def _runs_table(sweeps: Dict[str, Dict[str, Any]]) -> Table:
-    rows: Dict[str, Dict[str, str]] = {}
+def _runs_table(sweeps: dict[str, dict[str, Any]]) -> Table:
+    rows: dict[str, dict[str, str]] = {}
     for source, sweep in sweeps.items():
         for name, record in sweep["variants"].items():
             checkpoint = record.get("checkpoint") or ""
@@ -61,7 +62,7 @@ def _runs_table(sweeps: Dict[str, Dict[str, Any]]) -> Table:
                  row_classes={n: "absent" for n, r in rows.items() if r["status"] != "done"})
 
 
-def _gallery_run(sweeps: Dict[str, Dict[str, Any]], variant: Optional[str]) -> Optional[tuple[str, Dict[str, Any]]]:
+def _gallery_run(sweeps: dict[str, dict[str, Any]], variant: str | None) -> tuple[str, dict[str, Any]] | None:
     """(folder, record) of the run whose predictions the gallery shows: ``variant``, else the
     first table's ``gallery`` variant that finished."""
     wanted = [variant] if variant else [t.get("gallery") for s in sweeps.values() for t in s["tables"].values()]
@@ -74,7 +75,7 @@ def _gallery_run(sweeps: Dict[str, Dict[str, Any]], variant: Optional[str]) -> O
 
 
 def report(dirs: Sequence[str], out: str, paper: bool = False, gallery: int = 4,
-           gallery_variant: Optional[str] = None) -> Dict[str, Path]:
+           gallery_variant: str | None = None) -> dict[str, Path]:
     """Write the report of the sweep folders ``dirs`` into ``out``; returns the written paths."""
     if not dirs:
         raise ValueError("give at least one sweep folder")
@@ -87,7 +88,8 @@ def report(dirs: Sequence[str], out: str, paper: bool = False, gallery: int = 4,
     for table, source in zip(tables, filled):
         if source.spec.plot is not None:
             table.figure = Figure(f"{source.spec.title}: metrics against {source.spec.plot.x_label.lower()}",
-                                  plot_png(source, paper), "Runs solid" + (", the paper's numbers dashed." if paper else "."))
+                                  plot_png(source, paper),
+                                  "Runs solid" + (", the paper's numbers dashed." if paper else "."))
     scales = sorted({str(t.get("scale")) for s in sweeps.values() for t in s["tables"].values()})
     intro = [f"Runs of {', '.join(map(str, dirs))} at scale {', '.join(scales)}. Accuracies and the invalid rate "
              "are fractions; Chamfer distances are DeepCAD's (squared distances, 2000 points a side), unscaled."]
@@ -126,7 +128,7 @@ def report(dirs: Sequence[str], out: str, paper: bool = False, gallery: int = 4,
     return paths
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="cadrecon report", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dirs", nargs="+", metavar="DIR", help="sweep folders (cadrecon sweep -o DIR)")

@@ -14,7 +14,8 @@ For each test model, the training program whose views look most like the test vi
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterable, List, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,17 +56,17 @@ class ViewRetrieval:
 
 
 def score_retrieval(retrieval: ViewRetrieval, batches: Iterable[Mapping[str, Any]], workers: int, seed: int,
-                    protocols: Sequence[str] = ("deepcad",)) -> tuple[Dict[str, float], Dict[str, str]]:
+                    protocols: Sequence[str] = ("deepcad",)) -> tuple[dict[str, float], dict[str, str]]:
     """Metrics of retrieval's predictions over evaluation ``batches`` (the loaders' uint8 batches,
     so the views are the ones the model is shown), by the same protocol as the model's; returns
     the flat metrics and, per test id, the id of the training model retrieved."""
     from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 
     metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed, protocols=protocols)
-    retrieved: Dict[str, str] = {}
+    retrieved: dict[str, str] = {}
     try:
         for batch in batches:
-            programs: List[np.ndarray] = []
+            programs: list[np.ndarray] = []
             for row, sample_id in enumerate(batch["id"]):
                 views = batch["images"][row][batch["view_mask"][row]]  # (S, H, W, 3) uint8
                 index = retrieval.nearest(views)

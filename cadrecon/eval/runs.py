@@ -19,7 +19,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any
 
 SWEEP_FILE = "sweep.json"
 
@@ -48,7 +48,7 @@ class VariantPaths:
     test_log = property(lambda self: self.root / "test.log")
 
 
-def read_json(path: Path) -> Dict[str, Any]:
+def read_json(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -69,12 +69,12 @@ def write_json(path: Path, data: Any) -> None:
     temporary.replace(path)
 
 
-def variant_dirs(sweep_dir: Path) -> Dict[str, VariantPaths]:
+def variant_dirs(sweep_dir: Path) -> dict[str, VariantPaths]:
     """Every variant folder of ``sweep_dir`` (one holding a run.json), by name."""
     return {p.name: VariantPaths(p) for p in sorted(Path(sweep_dir).iterdir()) if (p / "run.json").is_file()}
 
 
-def load_sweep(sweep_dir: str | Path) -> Dict[str, Any]:
+def load_sweep(sweep_dir: str | Path) -> dict[str, Any]:
     """``{"tables": {name: table section}, "variants": {name: record + "metrics" + "config"}}``.
 
     Records and metrics come from the variant folders, so a report is current even while

@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any
 
 from cadrecon.eval.report import Table
 
@@ -43,7 +44,7 @@ class MetricFormat:
 
 
 # Every metric a sweep run records (the test stage's test_metrics.json plus parameter counts).
-PAPER_FORMATS: Dict[str, MetricFormat] = {
+PAPER_FORMATS: dict[str, MetricFormat] = {
     "acc_cmd": MetricFormat("ACC cmd ↑"),
     "acc_param": MetricFormat("ACC param ↑"),
     "cd_mean": MetricFormat("Mean CD ↓"),
@@ -76,7 +77,7 @@ class ColumnSpec:
     decimals: int = 4
     scale: float = 1.0
 
-    def format(self, value: Optional[float | str]) -> str:
+    def format(self, value: float | str | None) -> str:
         if value is None or (isinstance(value, float) and math.isnan(value)):
             return "–"
         if isinstance(value, str):
@@ -87,16 +88,16 @@ class ColumnSpec:
 @dataclass(frozen=True)
 class RowSpec:
     label: str
-    variant: Optional[str]  # None: a system the project does not run (paper numbers only)
-    paper: Dict[str, float]
-    text: Dict[str, str]
-    section: Optional[str] = None  # the group heading this row opens, if any
+    variant: str | None  # None: a system the project does not run (paper numbers only)
+    paper: dict[str, float]
+    text: dict[str, str]
+    section: str | None = None  # the group heading this row opens, if any
 
 
 @dataclass(frozen=True)
 class PlotSpec:
     x_label: str
-    metrics: List[str]
+    metrics: list[str]
 
 
 @dataclass(frozen=True)
@@ -104,23 +105,23 @@ class TableSpec:
     name: str  # the ablation file's stem
     title: str
     paper_label: str
-    columns: List[ColumnSpec]
-    rows: List[RowSpec]
+    columns: list[ColumnSpec]
+    rows: list[RowSpec]
     transpose: bool = False
-    plot: Optional[PlotSpec] = None
+    plot: PlotSpec | None = None
     note: str = ""
 
     @property
-    def metric_columns(self) -> List[ColumnSpec]:
+    def metric_columns(self) -> list[ColumnSpec]:
         return [c for c in self.columns if c.is_metric]
 
     @property
-    def variants(self) -> List[str]:
+    def variants(self) -> list[str]:
         """The variants the table's rows need, in row order."""
         return [r.variant for r in self.rows if r.variant is not None]
 
     @classmethod
-    def from_dict(cls, name: str, data: Any, where: str) -> "TableSpec":
+    def from_dict(cls, name: str, data: Any, where: str) -> TableSpec:
         """Validate an ablation file's ``table`` section; ``where`` names the file in errors."""
         def fail(message: str) -> TableSpecError:
             return TableSpecError(f"{where}: table: {message}")
@@ -160,7 +161,7 @@ class TableSpec:
                    columns=columns, rows=rows, transpose=transpose, plot=plot,
                    note=str(data.get("note", "")))
 
-    def to_dict(self) -> Dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:
         """The ``table`` section this spec was read from, normalized (what sweep.json stores)."""
         columns = [{"metric": c.key, "decimals": c.decimals} if c.is_metric else {"text": c.key, "label": c.label}
                    for c in self.columns]
@@ -168,13 +169,13 @@ class TableSpec:
         for row in self.rows:
             if row.section is not None:
                 rows.append({"section": row.section})
-            entry: Dict[str, Any] = {"label": row.label, "paper": dict(row.paper)}
+            entry: dict[str, Any] = {"label": row.label, "paper": dict(row.paper)}
             if row.variant is not None:
                 entry["variant"] = row.variant
             if row.text:
                 entry["text"] = dict(row.text)
             rows.append(entry)
-        out: Dict[str, Any] = {"title": self.title, "paper_label": self.paper_label, "columns": columns,
+        out: dict[str, Any] = {"title": self.title, "paper_label": self.paper_label, "columns": columns,
                                "rows": rows, "transpose": self.transpose, "note": self.note}
         if self.plot is not None:
             out["plot"] = {"x_label": self.plot.x_label, "metrics": list(self.plot.metrics)}
@@ -198,13 +199,13 @@ def _column(entry: Any, fail) -> ColumnSpec:
     return ColumnSpec(key, fmt.label, is_metric=True, decimals=decimals, scale=fmt.scale)
 
 
-def _rows(entries: Any, columns: Sequence[ColumnSpec], fail) -> List[RowSpec]:
+def _rows(entries: Any, columns: Sequence[ColumnSpec], fail) -> list[RowSpec]:
     if not isinstance(entries, list) or not entries:
         raise fail("rows must be a non-empty list")
     metric_keys = {c.key for c in columns if c.is_metric}
     text_keys = {c.key for c in columns if not c.is_metric}
-    rows: List[RowSpec] = []
-    section: Optional[str] = None
+    rows: list[RowSpec] = []
+    section: str | None = None
     for entry in entries:
         if not isinstance(entry, Mapping):
             raise fail(f"a row is a mapping, got {entry!r}")
@@ -240,16 +241,16 @@ def _rows(entries: Any, columns: Sequence[ColumnSpec], fail) -> List[RowSpec]:
 class FilledRow:
     spec: RowSpec
     status: str  # "done", "failed", "not run", "paper only"
-    values: Dict[str, Optional[float]] = field(default_factory=dict)  # the run's metrics
+    values: dict[str, float | None] = field(default_factory=dict)  # the run's metrics
 
 
 @dataclass
 class FilledTable:
     spec: TableSpec
-    rows: List[FilledRow]
+    rows: list[FilledRow]
     source: str = ""  # the sweep folder the runs came from
 
-    def to_dict(self) -> Dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:
         """Row label -> the run's metric values (None where missing), status and variant."""
         return {row.spec.label: {"variant": row.spec.variant, "status": row.status,
                                  "values": {c.key: row.values.get(c.key) for c in self.spec.metric_columns},
@@ -274,7 +275,7 @@ def fill_table(spec: TableSpec, runs: Mapping[str, Mapping[str, Any]], source: s
     return FilledTable(spec, rows, source)
 
 
-def _number(value: Any) -> Optional[float]:
+def _number(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
@@ -300,8 +301,8 @@ def to_report_table(filled: FilledTable, with_paper: bool) -> Table:
     title = f"{spec.title} ({spec.paper_label})" if spec.paper_label else spec.title
     if spec.transpose:  # one row per metric (and per metric's paper numbers), one column per table row
         names = [_run_label(row) for row in filled.rows]
-        rows: Dict[str, Dict[str, str]] = {}
-        row_classes: Dict[str, str] = {}
+        rows: dict[str, dict[str, str]] = {}
+        row_classes: dict[str, str] = {}
         for column in spec.metric_columns:
             rows[column.label] = {name: column.format(row.values.get(column.key))
                                   for name, row in zip(names, filled.rows)}
@@ -313,7 +314,7 @@ def to_report_table(filled: FilledTable, with_paper: bool) -> Table:
                      column_labels={name: name for name in names}, row_classes=row_classes)
 
     rows = {}
-    sections: Dict[str, str] = {}
+    sections: dict[str, str] = {}
     row_classes = {}
     for row in filled.rows:
         text = {c.key: row.spec.text.get(c.key, "") for c in spec.columns if not c.is_metric}

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -35,7 +35,7 @@ def render_mesh(mesh, intrinsics: np.ndarray, extrinsics: np.ndarray, size: Sequ
 
 
 def render_program(vec: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray, size: Sequence[int],
-                   renderer=None) -> Optional[np.ndarray]:
+                   renderer=None) -> np.ndarray | None:
     """The program's solid seen from the given camera, or None when the program is invalid."""
     mesh = program_mesh(vec)
     return None if mesh is None else render_mesh(mesh, intrinsics, extrinsics, size, renderer)

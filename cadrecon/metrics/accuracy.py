@@ -21,8 +21,9 @@ the macro average of all shapes whatever the split between ranks.
 from __future__ import annotations
 
 from abc import abstractmethod
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Dict, Literal, Mapping, Sequence, Tuple
+from typing import Literal
 
 import numpy as np
 import torch
@@ -54,7 +55,7 @@ _EXACT_ARGS[EXT_IDX, ARG_NAMES.index("b")] = True
 _EXACT_ARGS[EXT_IDX, ARG_NAMES.index("u")] = True
 
 # The paper's per-primitive table: name -> (command, the argument columns it covers).
-PRIMITIVE_GROUPS: Dict[str, Tuple[int, Tuple[str, ...]]] = {
+PRIMITIVE_GROUPS: dict[str, tuple[int, tuple[str, ...]]] = {
     "Line": (LINE_IDX, ("x", "y")),
     "Arc": (ARC_IDX, ("x", "y", "alpha", "f")),
     "Circle": (CIRCLE_IDX, ("x", "y", "r")),
@@ -239,7 +240,7 @@ class CommandBreakdown(_ProgramMetric):
         self.arg_count.index_add_(0, rows_cmd, cmp.arg_used[cmp.param_rows].long())
         self.arg_right.index_add_(0, rows_cmd, (cmp.arg_correct & cmp.arg_used)[cmp.param_rows].long())
 
-    def compute(self) -> Dict[str, Tensor]:
+    def compute(self) -> dict[str, Tensor]:
         nan = torch.tensor(float("nan"), dtype=torch.float64, device=self.cmd_count.device)
         command = torch.where(self.cmd_count > 0, self.cmd_right.double() / self.cmd_count.clamp(min=1), nan)
         argument = torch.where(self.arg_count > 0, self.arg_right.double() / self.arg_count.clamp(min=1), nan)
@@ -256,7 +257,8 @@ class PrimitiveAccuracy(_ProgramMetric):
     ``compute()`` -> ``{name: scalar}``, NaN for a group without rows.
     """
 
-    def __init__(self, tolerance: int = ACC_TOLERANCE, groups: Mapping[str, Tuple[int, Sequence[str]]] = PRIMITIVE_GROUPS,
+    def __init__(self, tolerance: int = ACC_TOLERANCE,
+                 groups: Mapping[str, tuple[int, Sequence[str]]] = PRIMITIVE_GROUPS,
                  **kwargs) -> None:
         super().__init__(**kwargs)
         self.tolerance = tolerance
@@ -283,7 +285,7 @@ class PrimitiveAccuracy(_ProgramMetric):
         self.count += of_group.sum(dim=1)
         self.right += (of_group & passes).sum(dim=1)
 
-    def compute(self) -> Dict[str, Tensor]:
+    def compute(self) -> dict[str, Tensor]:
         acc = torch.where(self.count > 0, self.right.double() / self.count.clamp(min=1),
                           torch.tensor(float("nan"), dtype=torch.float64, device=self.count.device))
         return {name: acc[i] for i, name in enumerate(self.group_names)}

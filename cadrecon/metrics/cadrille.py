@@ -36,9 +36,9 @@ GT mesh is missing or not a mesh (the reason says which file), or when the build
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -48,7 +48,7 @@ N_POINTS_CADRILLE = 8192
 _MIN_EXTENT = 1e-7  # cadrille leaves a mesh this small unscaled
 
 # A GT is a mesh file (``<id>.stl``) or a GT program (an (N, 17) vector) to build.
-GroundTruth = Union[str, np.ndarray]
+GroundTruth = str | np.ndarray
 
 
 class GroundTruthError(ValueError):
@@ -61,10 +61,10 @@ class CadrilleScore:
     shape is invalid or its IoU could not be computed (``iou_reason``)."""
 
     id: str
-    chamfer: Optional[float]
-    iou: Optional[float]
-    reason: Optional[str] = None
-    iou_reason: Optional[str] = None
+    chamfer: float | None
+    iou: float | None
+    reason: str | None = None
+    iou_reason: str | None = None
 
     @property
     def invalid(self) -> bool:
@@ -96,7 +96,7 @@ def program_volume_mesh(vec, strict: bool = False):
     return to_unit_cube(mesh)
 
 
-def load_gt_mesh(path: Union[str, Path]):
+def load_gt_mesh(path: str | Path):
     """A GT mesh file as one Trimesh (as cadrille's ``trimesh.load_mesh``); GroundTruthError
     naming the file when it is missing, unreadable or holds no triangles."""
     import trimesh
@@ -125,7 +125,7 @@ def chamfer_8192(gt_mesh, pred_mesh, n_points: int, seed: int) -> float:
     return float(np.mean(np.square(to_gt)) + np.mean(np.square(to_pred)))
 
 
-def volumetric_iou(gt_mesh, pred_mesh) -> Tuple[Optional[float], Optional[str]]:
+def volumetric_iou(gt_mesh, pred_mesh) -> tuple[float | None, str | None]:
     """cadrille's ``compute_iou`` -> (IoU, None), or (None, why) where it returns None."""
     try:
         gt_parts, pred_parts = gt_mesh.split(), pred_mesh.split()
@@ -158,7 +158,7 @@ class CadrilleJob:
     seed: int = 0
     strict: bool = False
 
-    def __call__(self, task: Tuple[str, np.ndarray, GroundTruth]) -> CadrilleScore:
+    def __call__(self, task: tuple[str, np.ndarray, GroundTruth]) -> CadrilleScore:
         shape_id, vec, gt = task
         try:
             gt_mesh = load_gt_mesh(gt) if isinstance(gt, str) else program_volume_mesh(gt, strict=True)
@@ -176,7 +176,7 @@ class CadrilleJob:
 def score_cadrille(ids: Sequence[str], vectors: Sequence[np.ndarray], ground_truths: Sequence[GroundTruth], *,
                    n_points: int = N_POINTS_CADRILLE, seed: int = 0, workers: int = 2, timeout_s: float = 60.0,
                    pool=None, progress: Callable[[Iterable], Iterable] | None = None,
-                   strict: bool = False) -> List[CadrilleScore]:
+                   strict: bool = False) -> list[CadrilleScore]:
     """One :class:`CadrilleScore` per shape, in input order.
 
     ids: (B,) names. vectors: B predicted (N_i, 17) programs. ground_truths: B GT mesh paths
@@ -190,7 +190,7 @@ def score_cadrille(ids: Sequence[str], vectors: Sequence[np.ndarray], ground_tru
                          f"{len(ids)}, {len(vectors)}, {len(ground_truths)}")
     tasks = [(shape_id, np.asarray(vec), gt if isinstance(gt, str) else np.asarray(gt))
              for shape_id, vec, gt in zip(ids, vectors, ground_truths)]
-    scores: List[Optional[CadrilleScore]] = [None] * len(tasks)
+    scores: list[CadrilleScore | None] = [None] * len(tasks)
     own_pool = pool is None
     pool = WorkerPool(workers=workers, timeout_s=timeout_s) if own_pool else pool
     try:

@@ -9,8 +9,6 @@
 
 from __future__ import annotations
 
-from typing import Dict
-
 import torch
 from torch import Tensor
 from torchmetrics import Metric
@@ -78,7 +76,7 @@ class ChamferDistance(Metric):
             raise ValueError(f"Chamfer distances must be finite and >= 0, got {distances.tolist()}")
         self.distances.append(distances.to(device=self.device, dtype=self.dtype))
 
-    def compute(self) -> Dict[str, Tensor]:
+    def compute(self) -> dict[str, Tensor]:
         values = dim_zero_cat(self.distances) if len(self.distances) else torch.zeros(0, dtype=self.dtype)
         values = values.to(torch.float64)
         low, high = bootstrap_median_interval(values)
@@ -135,5 +133,5 @@ class VolumetricIoU(Metric):
         self.n_defined += int(defined.sum())
         self.n += iou.numel()
 
-    def compute(self) -> Dict[str, Tensor]:
+    def compute(self) -> dict[str, Tensor]:
         return {"mean": self.total / self.n_defined, "invalid_ratio": (self.n - self.n_defined).double() / self.n}

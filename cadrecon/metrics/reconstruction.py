@@ -22,8 +22,8 @@ the solid itself: a shape that builds into several solids is sampled as it is.
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Callable, Iterable, Iterator, List, Optional, Sequence
 
 import numpy as np
 
@@ -39,8 +39,8 @@ class ShapeScore:
     """The outcome for one shape: a Chamfer distance, or the reason it is invalid."""
 
     id: str
-    chamfer: Optional[float]
-    reason: Optional[str] = None
+    chamfer: float | None
+    reason: str | None = None
 
     @property
     def invalid(self) -> bool:
@@ -80,7 +80,7 @@ def gt_subsample_seed(seed: int, shape_id: str) -> int:
 def score_reconstructions(
     ids: Sequence[str],
     vectors: Sequence[np.ndarray],
-    gt_points: Sequence[Optional[np.ndarray]],
+    gt_points: Sequence[np.ndarray | None],
     *,
     n_points: int = N_POINTS_EVAL,
     seed: int = 0,
@@ -89,7 +89,7 @@ def score_reconstructions(
     pool=None,
     progress: Callable[[Iterable], Iterable] | None = None,
     strict: bool = False,
-) -> List[ShapeScore]:
+) -> list[ShapeScore]:
     """One ``ShapeScore`` per shape, in input order.
 
     ids: (B,) names (seed derivation and messages). vectors: B predicted (N_i, 17) programs.
@@ -104,7 +104,7 @@ def score_reconstructions(
 
     if not len(ids) == len(vectors) == len(gt_points):
         raise ValueError(f"ids, vectors and gt_points differ in length: {len(ids)}, {len(vectors)}, {len(gt_points)}")
-    scores: List[Optional[ShapeScore]] = [None] * len(ids)
+    scores: list[ShapeScore | None] = [None] * len(ids)
     tasks, task_shape = [], []
     for index, (shape_id, vec, gt) in enumerate(zip(ids, vectors, gt_points)):
         if gt is None:

@@ -14,7 +14,7 @@ own mesh (keys ``cadrille_iou_mean``, ``cadrille_cd_mean``, ``cadrille_cd_median
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -57,8 +57,8 @@ class ProgramMetrics(nn.Module):
             self.cadrille_iou = VolumetricIoU()
         self._pool = None
 
-    def update(self, programs: Sequence[np.ndarray], target: Tensor, points: Optional[Tensor] = None,
-               ids: Optional[Sequence[str]] = None) -> None:
+    def update(self, programs: Sequence[np.ndarray], target: Tensor, points: Tensor | None = None,
+               ids: Sequence[str] | None = None) -> None:
         """programs: B unpadded (N_i, 17) predictions; target (B, L, 17) padded GT; points (B, M, 3)
         GT surface points (the deepcad protocol's GT)."""
         preds = pad_programs(programs).to(target.device)
@@ -100,7 +100,7 @@ class ProgramMetrics(nn.Module):
             self._pool = WorkerPool(workers=self.workers, timeout_s=self.timeout_s)
         return self._pool
 
-    def compute_flat(self) -> Dict[str, Tensor]:
+    def compute_flat(self) -> dict[str, Tensor]:
         """``{prefix + key: scalar}`` with the keys of ``cadrecon eval deepcad``."""
         out = {"acc_cmd": self.acc_cmd.compute(), "acc_param": self.acc_param.compute()}
         # ACC_param averages over the shapes with a right curve/Ext command only: the share of
@@ -132,6 +132,6 @@ class ProgramMetrics(nn.Module):
             self._pool = None
 
 
-def finite_or_none(value: float) -> Optional[float]:
+def finite_or_none(value: float) -> float | None:
     """JSON has no NaN: report a metric that could not be computed as null."""
     return None if value is None or math.isnan(value) else float(value)

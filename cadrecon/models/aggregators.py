@@ -19,7 +19,8 @@ from valid views only. View weights are 0 on padded views.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import NamedTuple, Optional, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -78,7 +79,7 @@ class ViewAggregator(nn.Module, ABC):
     def pool(self, views: Tensor, view_mask: Tensor) -> tuple[Tensor, Tensor]:
         """(B, S, d_v) encoded views -> fused (B, d_v) and view weights (B, S)."""
 
-    def forward(self, features: Tensor, view_mask: Optional[Tensor] = None) -> Aggregated:
+    def forward(self, features: Tensor, view_mask: Tensor | None = None) -> Aggregated:
         """features (B, S, h, w, C_in), view_mask (B, S) bool (None: all valid) -> :class:`Aggregated`."""
         if features.dim() != 5:
             raise ValueError(f"features must be (B, S, h, w, C), got {tuple(features.shape)}")

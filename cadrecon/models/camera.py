@@ -20,7 +20,8 @@ The decoder predicts the same encoding for the auxiliary camera loss (``losses.C
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -88,7 +89,7 @@ class CameraConditionEncoder(nn.Module):
         self.output_norm = nn.LayerNorm(embed_dim)
 
     def forward(self, extrinsics: Tensor, intrinsics: Tensor, image_size_hw: Sequence[int],
-                has_camera: Optional[Tensor] = None, view_mask: Optional[Tensor] = None) -> Tensor:
+                has_camera: Tensor | None = None, view_mask: Tensor | None = None) -> Tensor:
         """extrinsics (B, S, 3, 4), intrinsics (B, S, 3, 3), masks (B, S) bool -> tokens (B, S, C).
 
         Cameras are taken relative to view 0 (with ``reference_frame="first_view"``), so where

@@ -3,8 +3,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional
+from typing import Any
 
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
@@ -14,8 +15,8 @@ class WeightsOnlyCheckpointIO(TorchCheckpointIO):
     """Lightning's checkpoint reader with ``weights_only=True`` whatever the caller or torch's
     default says: a checkpoint that carries a pickled object is refused, its code never runs."""
 
-    def load_checkpoint(self, path, map_location: Optional[Callable] = None, weights_only: Optional[bool] = None
-                        ) -> Dict[str, Any]:
+    def load_checkpoint(self, path, map_location: Callable | None = None, weights_only: bool | None = None
+                        ) -> dict[str, Any]:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(2, "checkpoint not found", str(path))

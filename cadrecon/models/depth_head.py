@@ -15,9 +15,8 @@ its keys are not VGGT's DPT keys (nothing loads them but this head).
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 

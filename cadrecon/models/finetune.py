@@ -24,7 +24,8 @@ LoRA sizes at rank r: a Linear(i, o) gains r (i + o) parameters, so a VGGT block
 
 from __future__ import annotations
 
-from typing import Dict, Literal, Optional, Sequence, Union
+from collections.abc import Sequence
+from typing import Literal
 
 from torch import nn
 
@@ -32,8 +33,8 @@ FinetuneMode = Literal["lora", "full", "frozen"]
 LORA_TARGETS = ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
 
 
-def apply_finetuning(backbone: nn.Module, mode: FinetuneMode = "lora", rank: int = 32, alpha: Optional[float] = None,
-                     dropout: float = 0.0, target_modules: Union[str, Sequence[str]] = LORA_TARGETS) -> nn.Module:
+def apply_finetuning(backbone: nn.Module, mode: FinetuneMode = "lora", rank: int = 32, alpha: float | None = None,
+                     dropout: float = 0.0, target_modules: str | Sequence[str] = LORA_TARGETS) -> nn.Module:
     """Set ``backbone`` up for ``mode`` in place and return it.
 
     LoRA: ``rank`` r, scaling ``alpha / r`` (``alpha`` None: alpha = r, scaling 1), ``dropout`` on
@@ -73,7 +74,7 @@ def merge_lora(backbone: nn.Module) -> nn.Module:
     return backbone
 
 
-def parameter_counts(module: nn.Module) -> Dict[str, int]:
+def parameter_counts(module: nn.Module) -> dict[str, int]:
     """{"trainable": parameters with requires_grad, "total": all parameters} (shared ones once)."""
     trainable = total = 0
     for parameter in module.parameters():

@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import inspect
 import math
-from typing import Any, Dict, Literal, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -98,7 +99,7 @@ class CADLoss(nn.Module):
         ce[used] = -(soft * log_p).sum(-1)
         return ce
 
-    def forward(self, command_logits: Tensor, args_logits: Tensor, cad: Tensor) -> Dict[str, Tensor]:
+    def forward(self, command_logits: Tensor, args_logits: Tensor, cad: Tensor) -> dict[str, Tensor]:
         commands, args = cad[..., 0].long(), cad[..., 1:].long()  # (B, L), (B, L, 16)
         positions = program_positions(commands)
         command_loss = F.cross_entropy(command_logits[positions].float(), commands[positions])
@@ -129,7 +130,7 @@ class CameraLoss(nn.Module):
         self.weights = {"translation": translation_weight, "rotation": rotation_weight, "focal": focal_weight}
         self.min_fov = min_fov
 
-    def forward(self, camera_pred: Tensor, camera_target: Tensor, camera_valid: Tensor) -> Dict[str, Tensor]:
+    def forward(self, camera_pred: Tensor, camera_target: Tensor, camera_valid: Tensor) -> dict[str, Tensor]:
         pred, target = camera_pred[camera_valid].float(), camera_target[camera_valid].float()  # (N, 9)
         count = max(len(pred), 1)  # no valid view: every term is 0
         q_pred, q_target = pred[:, 3:7], target[:, 3:7]
@@ -178,7 +179,7 @@ class DepthLoss(nn.Module):
         super().__init__()
         self.gamma, self.alpha, self.gradient_weight, self.scales = gamma, alpha, gradient_weight, scales
 
-    def forward(self, depth_pred: Tensor, depth_conf: Tensor, depths: Tensor, view_mask: Tensor) -> Dict[str, Tensor]:
+    def forward(self, depth_pred: Tensor, depth_conf: Tensor, depths: Tensor, view_mask: Tensor) -> dict[str, Tensor]:
         valid = (depths > 0) & view_mask[..., None, None]  # (B, S, H, W)
         pred, conf, target = depth_pred.float(), depth_conf.float(), depths.float()
         log_conf = conf.log()
@@ -211,8 +212,8 @@ class LossSet(nn.Module):
     def __init__(self, terms: Sequence[Mapping[str, Any]] = ({"name": "cad"}, {"name": "camera"})) -> None:
         super().__init__()
         self.heads = nn.ModuleDict()
-        self.weights: Dict[str, float] = {}
-        self.inputs: Dict[str, tuple[str, ...]] = {}
+        self.weights: dict[str, float] = {}
+        self.inputs: dict[str, tuple[str, ...]] = {}
         listed = set()
         for term in terms:
             unknown = set(term) - {"name", "weight", "init_args"}
@@ -229,10 +230,10 @@ class LossSet(nn.Module):
             self.weights[name] = weight
             self.inputs[name] = tuple(inspect.signature(head.forward).parameters)
 
-    def forward(self, **inputs: Tensor) -> Dict[str, Tensor]:
+    def forward(self, **inputs: Tensor) -> dict[str, Tensor]:
         if not self.heads:
             raise ValueError("no loss head is switched on")
-        out: Dict[str, Tensor] = {}
+        out: dict[str, Tensor] = {}
         total = 0.0
         for name, head in self.heads.items():
             missing = [key for key in self.inputs[name] if key not in inputs]

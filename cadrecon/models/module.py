@@ -14,22 +14,22 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any
 
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from cadrecon.cad.constants import MAX_TOTAL_LEN
+from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
 from cadrecon.models.camera import CameraConditionDecoder, CameraConditionEncoder, camera_pose_encoding
 from cadrecon.models.decoder import ProgramLogits, SequenceDecoder
 from cadrecon.models.finetune import apply_finetuning, parameter_counts
 from cadrecon.models.losses import LossSet
-from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
 
 log = logging.getLogger(__name__)
 
@@ -78,23 +78,23 @@ class CadReconModule(pl.LightningModule):
     def __init__(
         self,
         backbone: str = "vggt",
-        backbone_kwargs: Optional[Dict[str, Any]] = None,
-        backbone_checkpoint: Optional[str] = None,
+        backbone_kwargs: dict[str, Any] | None = None,
+        backbone_checkpoint: str | None = None,
         finetune: str = "lora",
         lora_rank: int = 32,
-        lora_alpha: Optional[float] = None,
+        lora_alpha: float | None = None,
         lora_dropout: float = 0.0,
-        lora_targets: Optional[List[str] | str] = None,
+        lora_targets: list[str] | str | None = None,
         feature_layer: int = -1,
         camera_input: bool = True,
         camera_decoder: bool = True,
-        camera_encoder_kwargs: Optional[Dict[str, Any]] = None,
-        camera_decoder_kwargs: Optional[Dict[str, Any]] = None,
+        camera_encoder_kwargs: dict[str, Any] | None = None,
+        camera_decoder_kwargs: dict[str, Any] | None = None,
         aggregator: str = "attention",
-        aggregator_kwargs: Optional[Dict[str, Any]] = None,
+        aggregator_kwargs: dict[str, Any] | None = None,
         latent_dim: int = 256,
-        decoder_kwargs: Optional[Dict[str, Any]] = None,
-        losses: Optional[List[Dict[str, Any]]] = None,
+        decoder_kwargs: dict[str, Any] | None = None,
+        losses: list[dict[str, Any]] | None = None,
         lr: float = 1e-3,
         weight_decay: float = 0.0,
         betas: Sequence[float] = (0.9, 0.999),
@@ -146,7 +146,7 @@ class CadReconModule(pl.LightningModule):
         self._init_metrics()
 
     # ------------------------------------------------------------------ model
-    def forward(self, batch: Mapping[str, Any]) -> Dict[str, Tensor]:
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
         images: Tensor = batch["images"]  # (B, S, 3, H, W)
         view_mask: Tensor = batch["view_mask"]  # (B, S)
         height, width = images.shape[-2:]
@@ -166,7 +166,7 @@ class CadReconModule(pl.LightningModule):
             out["camera_pred"] = self.camera_head(features[:, :, 0].float())  # (B, S, 9)
         return out
 
-    def _losses(self, batch: Mapping[str, Any], out: Mapping[str, Tensor]) -> Dict[str, Tensor]:
+    def _losses(self, batch: Mapping[str, Any], out: Mapping[str, Tensor]) -> dict[str, Tensor]:
         inputs = {"command_logits": out["command_logits"], "args_logits": out["args_logits"],
                   "cad": batch["cad"]}
         if self.camera_head is not None:
@@ -191,12 +191,13 @@ class CadReconModule(pl.LightningModule):
         finite = bool(torch.isfinite(losses["loss"].detach()))
         if not self.trainer.strategy.reduce_boolean_decision(finite, all=True):
             bad = sorted(k for k, v in losses.items() if not torch.isfinite(v.detach()).all())
-            raise NonFiniteLossError(f"non-finite training loss at step {self.global_step} ({', '.join(bad) or 'on another rank'}; "
+            where = ", ".join(bad) or "on another rank"
+            raise NonFiniteLossError(f"non-finite training loss at step {self.global_step} ({where}; "
                                      f"batch {list(batch.get('id', []))}): stopped before the optimizer step, "
                                      "checkpoints saved so far are kept")
         return losses["loss"]
 
-    def configure_optimizers(self) -> Dict[str, Any]:
+    def configure_optimizers(self) -> dict[str, Any]:
         hp = self.hparams
         params = [p for p in self.parameters() if p.requires_grad]
         optimizer_cls = torch.optim.AdamW if hp.weight_decay > 0 else torch.optim.Adam
@@ -232,12 +233,11 @@ class CadReconModule(pl.LightningModule):
                                            timeout_s=hp.eval_timeout_s, seed=hp.eval_seed,
                                            protocols=hp.protocols if hp.eval_geometry else ("deepcad",))
 
-    def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False) -> List[np.ndarray]:
+    def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False) -> list[np.ndarray]:
         """Logits -> one unpadded (N, 17) program per sample (constrained or argmax); with
         ``choose_buildable`` the constrained beam's most probable valid solid, built in the test
         metrics' kernel worker pool (up until :meth:`close_decode_pool`)."""
-        from cadrecon.cad.constrained import (argmax_decode, constrained_candidates, most_buildable,
-                                              truncate_at_eos)
+        from cadrecon.cad.constrained import argmax_decode, constrained_candidates, most_buildable, truncate_at_eos
 
         commands = out["command_logits"].detach().float().cpu().numpy()
         args = out["args_logits"].detach().float().cpu().numpy()
@@ -252,7 +252,7 @@ class CadReconModule(pl.LightningModule):
     def close_decode_pool(self) -> None:
         self.test_metrics.close()
 
-    def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> Dict[str, Any]:
+    def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> dict[str, Any]:
         out = self(batch)
         losses = self._losses(batch, out)
         batch_size = batch["images"].shape[0]
@@ -272,7 +272,7 @@ class CadReconModule(pl.LightningModule):
         if self.trainer.state.fn == "validate" and self.trainer.is_global_zero:
             self._write_metrics_json("validate", results)
 
-    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> Dict[str, Any]:
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
         # the decoded programs go to callbacks (e.g. a DeepCADResultWriter added on request)
         return {"id": batch["id"], **self._evaluate(batch, self.test_metrics, "test")}
 
@@ -291,7 +291,7 @@ class CadReconModule(pl.LightningModule):
         path.write_text(json.dumps(values, indent=2, sort_keys=True))
         log.info("wrote %s", path)
 
-    def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> Dict[str, Any]:
+    def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
         out = self(batch)
         return {"id": batch["id"], "programs": self.decode(out, choose_buildable=self.hparams.choose_buildable),
                 "view_weights": out["view_weights"].detach().cpu(),

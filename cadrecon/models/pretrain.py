@@ -20,8 +20,9 @@ import json
 import logging
 import math
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -53,10 +54,10 @@ class GeometricPretrainModule(pl.LightningModule):
     def __init__(
         self,
         backbone: str = "vggt",
-        backbone_kwargs: Optional[Dict[str, Any]] = None,
-        camera_head_kwargs: Optional[Dict[str, Any]] = None,
-        depth_head_kwargs: Optional[Dict[str, Any]] = None,
-        losses: Optional[List[Dict[str, Any]]] = None,
+        backbone_kwargs: dict[str, Any] | None = None,
+        camera_head_kwargs: dict[str, Any] | None = None,
+        depth_head_kwargs: dict[str, Any] | None = None,
+        losses: list[dict[str, Any]] | None = None,
         lr: float = 1e-3,
         weight_decay: float = 0.05,
         betas: Sequence[float] = (0.9, 0.95),
@@ -73,7 +74,7 @@ class GeometricPretrainModule(pl.LightningModule):
                                     **(depth_head_kwargs or {}))
         self.losses = LossSet(losses if losses is not None else [{"name": "camera"}, {"name": "depth"}])
 
-    def forward(self, images: Tensor) -> Dict[str, Tensor]:
+    def forward(self, images: Tensor) -> dict[str, Tensor]:
         """images (B, S, 3, H, W) in [0, 1] -> camera_pred (B, S, 9), depth_pred and depth_conf (B, S, H, W)."""
         height, width = images.shape[-2:]
         layers, patch_start = self.aggregator(images)  # VGGT's learned camera tokens: first view vs others
@@ -82,7 +83,7 @@ class GeometricPretrainModule(pl.LightningModule):
         return {"camera_pred": self.camera_head(layers[-1][:, :, 0].float()),
                 "depth_pred": depth, "depth_conf": confidence}
 
-    def _step(self, batch: Mapping[str, Any]) -> tuple[Dict[str, Tensor], Dict[str, Tensor]]:
+    def _step(self, batch: Mapping[str, Any]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         if "depths" not in batch:
             raise ValueError("geometric pretraining needs depth maps: build the shards with "
                              "`cadrecon data build --depth`")
@@ -114,7 +115,7 @@ class GeometricPretrainModule(pl.LightningModule):
         self.log_dict({f"val/{k}": v for k, v in {**losses, **errors}.items()}, batch_size=batch_size,
                       on_epoch=True, on_step=False)
 
-    def configure_optimizers(self) -> Dict[str, Any]:
+    def configure_optimizers(self) -> dict[str, Any]:
         hp = self.hparams
         params = [p for p in self.parameters() if p.requires_grad]
         optimizer = torch.optim.AdamW(params, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
@@ -130,7 +131,7 @@ class GeometricPretrainModule(pl.LightningModule):
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
-    def prior_state_dict(self) -> Dict[str, Tensor]:
+    def prior_state_dict(self) -> dict[str, Tensor]:
         """The weights in VGGT's checkpoint layout: ``aggregator.*``, ``camera_head.*``, ``depth_head.*``."""
         return {key: value.detach().cpu().clone() for key, value in self.state_dict().items()
                 if key.split(".", 1)[0] in PRIOR_PARTS}
@@ -154,7 +155,7 @@ def normalized_scene(depths: Tensor, extrinsics: Tensor, view_mask: Tensor) -> t
 
 
 @torch.no_grad()
-def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> Dict[str, Tensor]:
+def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> dict[str, Tensor]:
     """Interpretable validation errors in the normalised scene (:func:`normalized_scene`): depth
     AbsRel over foreground pixels, and for the views after the first, the camera centre's L1
     error and the rotation's angle error in degrees."""
@@ -174,7 +175,7 @@ def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> Dict
             "camera_rotation_deg": torch.rad2deg(torch.arccos(cos)).mean()}
 
 
-def reference_output(backbone: torch.nn.Module, image_size: int) -> Dict[str, Any]:
+def reference_output(backbone: torch.nn.Module, image_size: int) -> dict[str, Any]:
     """A fingerprint of what ``backbone`` computes: its last layer on a seeded input (eval mode),
     for a test to check that a prior reloads into the same function."""
     generator = torch.Generator().manual_seed(0)
@@ -200,9 +201,9 @@ class ExportPrior(Callback):
     and :func:`reference_output`, so a reload can be checked.
     """
 
-    def __init__(self, path: Optional[str] = None) -> None:
+    def __init__(self, path: str | None = None) -> None:
         self.path = path
-        self._started: Optional[float] = None
+        self._started: float | None = None
 
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self._started = time.time()

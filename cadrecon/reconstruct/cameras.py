@@ -53,9 +53,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +69,7 @@ OUR_FORMAT = "cadrecon-cameras/1"
 # (max |coord| = 0.75; range 0.38..1.07; benchmarks/results/reconstruct.md).
 TRAINING_RADIUS = 0.76
 # COLMAP camera models: name -> parameter names (the first are the pinhole ones)
-COLMAP_MODELS: Dict[str, Tuple[str, ...]] = {
+COLMAP_MODELS: dict[str, tuple[str, ...]] = {
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
     "PINHOLE": ("fx", "fy", "cx", "cy"),
     "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
@@ -88,12 +89,12 @@ class FrameCamera:
     or only as fields of view (radians) to be applied to the actual image."""
 
     extrinsics: np.ndarray  # (3, 4) camera-from-world, OpenCV axes
-    intrinsics: Optional[np.ndarray] = None  # (3, 3) pixels
-    image_size: Optional[Tuple[int, int]] = None  # (width, height) the intrinsics refer to
-    fov_x: Optional[float] = None
-    fov_y: Optional[float] = None
+    intrinsics: np.ndarray | None = None  # (3, 3) pixels
+    image_size: tuple[int, int] | None = None  # (width, height) the intrinsics refer to
+    fov_x: float | None = None
+    fov_y: float | None = None
 
-    def intrinsics_for(self, size: Tuple[int, int], where: str) -> np.ndarray:
+    def intrinsics_for(self, size: tuple[int, int], where: str) -> np.ndarray:
         """(3, 3) pixel intrinsics for an image of ``size`` (width, height)."""
         width, height = size
         if self.intrinsics is None:
@@ -122,11 +123,11 @@ class CameraFile:
     path: str
     format: str  # "cadrecon" | "colmap" | "transforms"
     keyed_by: str  # "file" | "index"
-    cameras: Dict[Any, FrameCamera]
+    cameras: dict[Any, FrameCamera]
 
 
 # ------------------------------------------------------------------------------ checks
-def _matrix(value: Any, shape: Tuple[int, int], what: str) -> np.ndarray:
+def _matrix(value: Any, shape: tuple[int, int], what: str) -> np.ndarray:
     try:
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -159,7 +160,7 @@ def _checked_rotation(rotation: np.ndarray, what: str) -> None:
                                f"det {np.linalg.det(rotation):.3g}); is it camera-to-world, or scaled?")
 
 
-def _checked_intrinsics(K: np.ndarray, size: Tuple[int, int], what: str) -> np.ndarray:
+def _checked_intrinsics(K: np.ndarray, size: tuple[int, int], what: str) -> np.ndarray:
     """(3, 3) pixel intrinsics of a ``size`` (width, height) image, finite, with a field of view
     in :data:`FIELD_OF_VIEW_DEG`."""
     if not np.isfinite(K).all() or not K[0, 0] > 0 or not K[1, 1] > 0 or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-6:
@@ -174,7 +175,7 @@ def _checked_intrinsics(K: np.ndarray, size: Tuple[int, int], what: str) -> np.n
     return K
 
 
-def _size(width: Any, height: Any, what: str) -> Tuple[int, int]:
+def _size(width: Any, height: Any, what: str) -> tuple[int, int]:
     if isinstance(width, bool) or isinstance(height, bool) or not all(
             isinstance(v, (int, float)) and v > 0 and float(v).is_integer() for v in (width, height)):
         raise ReconstructError(f"{what}: width and height must be positive integers, got {width!r} x {height!r}")
@@ -198,7 +199,7 @@ def read_our_cameras(path: Path, data: Mapping[str, Any]) -> CameraFile:
     frames = data.get("frames")
     if not isinstance(frames, list) or not frames:
         raise ReconstructError(f"camera file {path}: 'frames' must be a non-empty list")
-    cameras: Dict[Any, FrameCamera] = {}
+    cameras: dict[Any, FrameCamera] = {}
     kinds = set()
     for i, entry in enumerate(frames):
         what = f"camera file {path}, frames[{i}]"
@@ -236,14 +237,14 @@ def read_our_cameras(path: Path, data: Mapping[str, Any]) -> CameraFile:
     return CameraFile(str(path), "cadrecon", kinds.pop(), cameras)
 
 
-def _colmap_lines(path: Path) -> List[str]:
+def _colmap_lines(path: Path) -> list[str]:
     try:
         return path.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise ReconstructError(f"COLMAP file {path}: cannot be read ({exc})") from exc
 
 
-def _numbers(tokens: Sequence[str], what: str) -> List[float]:
+def _numbers(tokens: Sequence[str], what: str) -> list[float]:
     try:
         values = [float(t) for t in tokens]
     except ValueError as exc:
@@ -260,8 +261,8 @@ def _integer(token: str, what: str) -> int:
         raise ReconstructError(f"{what}: expected an integer id, got {token!r}") from exc
 
 
-def _colmap_intrinsics(model: str, params: List[float], size: Tuple[int, int], what: str
-                       ) -> Tuple[np.ndarray, Dict[str, float]]:
+def _colmap_intrinsics(model: str, params: list[float], size: tuple[int, int], what: str
+                       ) -> tuple[np.ndarray, dict[str, float]]:
     names = COLMAP_MODELS[model]
     values = dict(zip(names, params))
     fx = values.get("fx", values.get("f"))
@@ -290,7 +291,7 @@ def read_colmap(folder: Path) -> CameraFile:
             raise ReconstructError(f"COLMAP model {folder} is binary; convert it to text with `colmap model_converter "
                                    f"--input_path {folder} --output_path {folder} --output_type TXT`")
         raise ReconstructError(f"COLMAP model {folder}: needs cameras.txt and images.txt")
-    intrinsics: Dict[int, Tuple[np.ndarray, Tuple[int, int]]] = {}
+    intrinsics: dict[int, tuple[np.ndarray, tuple[int, int]]] = {}
     for number, line in enumerate(_colmap_lines(cameras_txt), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
@@ -314,7 +315,7 @@ def read_colmap(folder: Path) -> CameraFile:
                         ", ".join(f"{k}={v:.3g}" for k, v in distortion.items()))
         intrinsics[_integer(tokens[0], what)] = (K, size)
 
-    cameras: Dict[Any, FrameCamera] = {}
+    cameras: dict[Any, FrameCamera] = {}
     lines = _colmap_lines(images_txt)
     index = 0
     while index < len(lines):
@@ -346,7 +347,7 @@ def read_colmap(folder: Path) -> CameraFile:
 def read_transforms(path: Path, data: Mapping[str, Any]) -> CameraFile:
     """A NeRF-style transforms.json (module doc)."""
     frames = data["frames"]
-    cameras: Dict[Any, FrameCamera] = {}
+    cameras: dict[Any, FrameCamera] = {}
     for i, entry in enumerate(frames):
         what = f"camera file {path}, frames[{i}]"
         if not isinstance(entry, dict) or "transform_matrix" not in entry or "file_path" not in entry:
@@ -426,7 +427,7 @@ def _image_name_matches(path: str, name: str) -> int:
     return 1 if not entry.suffix and image.stem == entry.name else 0
 
 
-def cameras_for_images(camera_file: CameraFile, paths: Sequence[str]) -> List[FrameCamera]:
+def cameras_for_images(camera_file: CameraFile, paths: Sequence[str]) -> list[FrameCamera]:
     """The camera of every image of ``paths``, in order; ReconstructError if one is missing."""
     if camera_file.keyed_by == "index":
         indices = sorted(camera_file.cameras)
@@ -435,9 +436,9 @@ def cameras_for_images(camera_file: CameraFile, paths: Sequence[str]) -> List[Fr
                                    f"{indices[0]}..{indices[-1]}), but {len(paths)} images are given: the camera count "
                                    f"must match the frames (index i is the i-th image)")
         return [camera_file.cameras[i] for i in range(len(paths))]
-    chosen: List[FrameCamera] = []
-    missing: List[str] = []
-    used: Dict[str, str] = {}
+    chosen: list[FrameCamera] = []
+    missing: list[str] = []
+    used: dict[str, str] = {}
     for path in paths:
         scores = {name: _image_name_matches(path, name) for name in camera_file.cameras}
         best = max(scores.values())
@@ -464,7 +465,7 @@ def cameras_for_images(camera_file: CameraFile, paths: Sequence[str]) -> List[Fr
     return chosen
 
 
-def cameras_for_video(camera_file: CameraFile) -> Dict[int, FrameCamera]:
+def cameras_for_video(camera_file: CameraFile) -> dict[int, FrameCamera]:
     """Frame number -> camera; only index-named cameras can name video frames."""
     if camera_file.keyed_by != "index":
         raise ReconstructError(f"camera file {camera_file.path} ({camera_file.format}) names its frames by file; "
@@ -479,7 +480,7 @@ class Normalization:
     """How the user's world was mapped into the model's: X_model = scale * (X_user - look_at)."""
 
     scale: float
-    look_at: Tuple[float, float, float]  # in the user's world
+    look_at: tuple[float, float, float]  # in the user's world
     mean_distance: float  # of the cameras to ``look_at``, user units
     target_distance: float  # the training distance it was scaled to
 
@@ -493,7 +494,7 @@ def training_distance(focal: float, size: int) -> float:
 
 
 def normalize_cameras(extrinsics: np.ndarray, intrinsics: np.ndarray, size: int
-                      ) -> Tuple[np.ndarray, Normalization]:
+                      ) -> tuple[np.ndarray, Normalization]:
     """(V, 3, 4) camera-from-world of the prepared views, their (V, 3, 3) intrinsics and image
     side -> extrinsics in the model's scale (module doc) and what was done."""
     from cadrecon.selection.gad import CameraLayout

@@ -17,7 +17,7 @@ import inspect
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any
 
 from cadrecon.reconstruct.errors import ReconstructError
 
@@ -35,9 +35,9 @@ class LoadedModel:
     device: str
     image_size: int
     eval_views: int
-    selection_kwargs: Dict[str, Any] = field(default_factory=dict)
+    selection_kwargs: dict[str, Any] = field(default_factory=dict)
     trained_with_cameras: bool = True  # data.use_cameras of the training run
-    global_step: Optional[int] = None
+    global_step: int | None = None
 
     @property
     def camera_input(self) -> bool:
@@ -58,7 +58,7 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def _read(path: Path) -> Dict[str, Any]:
+def _read(path: Path) -> dict[str, Any]:
     import torch
 
     if not path.exists():
@@ -83,7 +83,7 @@ def _read(path: Path) -> Dict[str, Any]:
     return checkpoint
 
 
-def _module_arguments(path: Path, hyper_parameters: Dict[str, Any]) -> Dict[str, Any]:
+def _module_arguments(path: Path, hyper_parameters: dict[str, Any]) -> dict[str, Any]:
     from cadrecon.models.module import CadReconModule
 
     accepted = set(inspect.signature(CadReconModule.__init__).parameters) - {"self"}
@@ -96,7 +96,7 @@ def _module_arguments(path: Path, hyper_parameters: Dict[str, Any]) -> Dict[str,
     return {**arguments, **OVERRIDES}
 
 
-def _image_size(path: Path, hyper_parameters: Dict[str, Any], data: Dict[str, Any]) -> int:
+def _image_size(path: Path, hyper_parameters: dict[str, Any], data: dict[str, Any]) -> int:
     size = data.get("image_size")
     if size is None:
         size = (hyper_parameters.get("backbone_kwargs") or {}).get("img_size")

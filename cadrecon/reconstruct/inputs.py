@@ -16,9 +16,9 @@ naming the file.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -42,17 +42,17 @@ class Frame:
     key: str | int
     name: str  # for people: the file name, or "frame 12"
     image: np.ndarray  # (H, W, 3) uint8 RGB
-    mask: Optional[np.ndarray] = None  # (H, W) bool
+    mask: np.ndarray | None = None  # (H, W) bool
 
     @property
-    def size(self) -> Tuple[int, int]:
+    def size(self) -> tuple[int, int]:
         """(width, height) in pixels."""
         return int(self.image.shape[1]), int(self.image.shape[0])
 
 
-def image_paths(items: Sequence[str]) -> List[str]:
+def image_paths(items: Sequence[str]) -> list[str]:
     """The image files named by ``items`` (files, or folders of image files taken in name order)."""
-    paths: List[str] = []
+    paths: list[str] = []
     for item in items:
         path = Path(item)
         if path.is_dir():
@@ -69,14 +69,14 @@ def image_paths(items: Sequence[str]) -> List[str]:
     return paths
 
 
-def _composite_on_white(rgba: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def _composite_on_white(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 4) uint8 -> RGB over white (H, W, 3) uint8 and the mask alpha > 1/2 (H, W)."""
     alpha = rgba[..., 3:4].astype(np.float32) / 255.0
     rgb = rgba[..., :3].astype(np.float32) * alpha + 255.0 * (1.0 - alpha)
     return np.clip(rgb + 0.5, 0, 255).astype(np.uint8), rgba[..., 3] > 127
 
 
-def read_image(path: str, stored_size: Optional[Tuple[int, int]] = None) -> Frame:
+def read_image(path: str, stored_size: tuple[int, int] | None = None) -> Frame:
     """One image file -> a :class:`Frame` (key = ``path``).
 
     ``stored_size`` (width, height): the size a camera file records for this image; when it is
@@ -112,13 +112,13 @@ def read_image(path: str, stored_size: Optional[Tuple[int, int]] = None) -> Fram
     return Frame(key=path, name=Path(path).name, image=np.asarray(picture.convert("RGB")).copy())
 
 
-def read_images(paths: Sequence[str], stored_sizes: Optional[Dict[str, Tuple[int, int]]] = None) -> List[Frame]:
+def read_images(paths: Sequence[str], stored_sizes: dict[str, tuple[int, int]] | None = None) -> list[Frame]:
     """Every file of ``paths`` as a frame (``stored_sizes``: see :func:`read_image`)."""
     stored_sizes = stored_sizes or {}
     return [read_image(path, stored_sizes.get(path)) for path in paths]
 
 
-def evenly_spaced(candidates: Sequence[int], count: int) -> List[int]:
+def evenly_spaced(candidates: Sequence[int], count: int) -> list[int]:
     """``count`` of the sorted ``candidates`` spread evenly from the first to the last (all if fewer)."""
     candidates = sorted(candidates)
     if len(candidates) <= count:
@@ -143,7 +143,7 @@ def video_frame_count(path: str) -> int:
     return int(count)
 
 
-def _decoded_frames(path: str) -> Iterable[Tuple[int, np.ndarray]]:
+def _decoded_frames(path: str) -> Iterable[tuple[int, np.ndarray]]:
     """(frame number, (H, W, 3) uint8) for every frame of the video, in order."""
     import imageio_ffmpeg
 
@@ -159,7 +159,7 @@ def _decoded_frames(path: str) -> Iterable[Tuple[int, np.ndarray]]:
         reader.close()  # stops ffmpeg when we leave early
 
 
-def read_video(path: str, max_frames: int = MAX_FRAMES, frame_numbers: Optional[Iterable[int]] = None) -> List[Frame]:
+def read_video(path: str, max_frames: int = MAX_FRAMES, frame_numbers: Iterable[int] | None = None) -> list[Frame]:
     """Up to ``max_frames`` frames of the video spread evenly over it, as :class:`Frame` s
     (key = frame number). ``frame_numbers``: the only frames that may be chosen (those with a camera)."""
     if max_frames < 1:

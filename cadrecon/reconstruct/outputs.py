@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import math
 import textwrap
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any
 
 import numpy as np
 
-from cadrecon.cad.constants import (ALL_COMMANDS, ARG_NAMES, CMD_ARGS_MASK, EXT_IDX, EXTENT_TYPE,
-                                    EXTRUDE_OPERATIONS)
+from cadrecon.cad.constants import ALL_COMMANDS, ARG_NAMES, CMD_ARGS_MASK, EXT_IDX, EXTENT_TYPE, EXTRUDE_OPERATIONS
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, CurveGeom, ExtrudeGeom, LineGeom, ProgramGeom
 
 PROGRAM_FORMAT = "cadrecon-program/1"
@@ -38,7 +38,7 @@ def _rounded(values: Any) -> Any:
     return np.round(np.asarray(values, dtype=np.float64), 6).tolist()
 
 
-def _curve(curve: CurveGeom) -> Dict[str, Any]:
+def _curve(curve: CurveGeom) -> dict[str, Any]:
     if isinstance(curve, LineGeom):
         return {"type": "Line", "start": _rounded(curve.start), "end": _rounded(curve.end)}
     if isinstance(curve, ArcGeom):
@@ -48,7 +48,7 @@ def _curve(curve: CurveGeom) -> Dict[str, Any]:
     raise TypeError(f"unknown curve {type(curve).__name__}")
 
 
-def _extrusion(index: int, rows: Tuple[int, int], extrude: ExtrudeGeom) -> Dict[str, Any]:
+def _extrusion(index: int, rows: tuple[int, int], extrude: ExtrudeGeom) -> dict[str, Any]:
     return {
         "extrusion": index,
         "rows": list(rows),
@@ -70,13 +70,13 @@ def program_geometry(vec: np.ndarray) -> ProgramGeom:
     return CADSequence.from_vector(vec).to_geometry()
 
 
-def describe_program(vec: np.ndarray) -> Dict[str, Any]:
+def describe_program(vec: np.ndarray) -> dict[str, Any]:
     """The content of ``program.json`` (module doc) for an unpadded (N, 17) program."""
     rows = np.asarray(vec, dtype=np.int64)
-    commands: List[Dict[str, Any]] = []
+    commands: list[dict[str, Any]] = []
     for i, row in enumerate(rows):
         command = int(row[0])
-        entry: Dict[str, Any] = {"row": i, "command": ALL_COMMANDS[command]}
+        entry: dict[str, Any] = {"row": i, "command": ALL_COMMANDS[command]}
         for name, used, value in zip(ARG_NAMES, CMD_ARGS_MASK[command], row[1:]):
             if used:
                 entry[name] = int(value)
@@ -86,7 +86,7 @@ def describe_program(vec: np.ndarray) -> Dict[str, Any]:
             if 0 <= entry["u"] < len(EXTENT_TYPE):
                 entry["extent_type"] = EXTENT_TYPE[entry["u"]]
         commands.append(entry)
-    description: Dict[str, Any] = {
+    description: dict[str, Any] = {
         "format": PROGRAM_FORMAT,
         "representation": "DeepCAD: rows [cmd, x, y, alpha, f, r, theta, phi, gamma, px, py, pz, s, e1, e2, b, u], "
                           "arguments as 8-bit codes (256 levels); unused arguments omitted",
@@ -114,9 +114,9 @@ class SolidResult:
     written all the same), or ``failed`` / ``timeout`` / ``crashed`` (no shape, no files)."""
 
     status: str
-    reason: Optional[str] = None
-    n_solids: Optional[int] = None
-    files: Dict[str, str] = field(default_factory=dict)  # format -> path
+    reason: str | None = None
+    n_solids: int | None = None
+    files: dict[str, str] = field(default_factory=dict)  # format -> path
 
     @property
     def valid(self) -> bool:
@@ -161,14 +161,14 @@ def render_solid(mesh_path: str, size: int = PREVIEW_SOLID_SIZE) -> np.ndarray:
     return render_mesh(mesh, K, extrinsics, (size, size))
 
 
-def _text_block(draw, xy: Tuple[int, int], text: str, width_chars: int, font) -> None:
+def _text_block(draw, xy: tuple[int, int], text: str, width_chars: int, font) -> None:
     x, y = xy
     for line in textwrap.wrap(text, width_chars) or [""]:
         draw.text((x, y), line, fill=(0, 0, 0), font=font)
         y += 12
 
 
-def write_preview(path: Path, solid: Optional[np.ndarray], solid_caption: str,
+def write_preview(path: Path, solid: np.ndarray | None, solid_caption: str,
                   views: Sequence[np.ndarray], view_captions: Sequence[str]) -> Path:
     """``preview.png``: the solid (or a grey panel saying why there is none) left, the views right."""
     from PIL import Image, ImageDraw, ImageFont

@@ -36,12 +36,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -62,7 +62,7 @@ class Reconstruction:
 
     out: Path
     program: np.ndarray  # (N, 17) int64
-    summary: Dict[str, Any]
+    summary: dict[str, Any]
 
     @property
     def valid(self) -> bool:
@@ -74,7 +74,7 @@ class _Collected(logging.Handler):
 
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
-        self.messages: List[str] = []
+        self.messages: list[str] = []
 
     def emit(self, record: logging.LogRecord) -> None:
         self.messages.append(record.getMessage())
@@ -92,7 +92,7 @@ def _collecting_warnings() -> Iterator[_Collected]:
 
 class _Timer:
     def __init__(self) -> None:
-        self.seconds: Dict[str, float] = {}
+        self.seconds: dict[str, float] = {}
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -101,7 +101,7 @@ class _Timer:
         self.seconds[name] = round(time.perf_counter() - start, 3)
 
 
-def _frames_and_cameras(images: Optional[Sequence[str]], video: Optional[str], cameras: Optional[str],
+def _frames_and_cameras(images: Sequence[str] | None, video: str | None, cameras: str | None,
                         max_frames: int):
     """Candidate frames and their cameras (None without ``--cameras``), plus what describes the input."""
     from cadrecon.reconstruct.cameras import cameras_for_images, cameras_for_video, read_camera_file
@@ -142,7 +142,7 @@ def _camera_decision(has_cameras: bool, model) -> tuple[bool, str]:
     return True, "cameras given to the model, relative to the first chosen view"
 
 
-def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: Optional[np.ndarray],
+def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray | None,
              use_cameras: bool) -> tuple[np.ndarray, np.ndarray]:
     """(K, S, S, 3) uint8 views -> the decoded program (N, 17) and the aggregator's view weights (K,)."""
     import torch
@@ -174,8 +174,8 @@ def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: Opti
     return program, out["view_weights"][0].float().cpu().numpy()
 
 
-def reconstruct(ckpt: str, out: str, images: Optional[Sequence[str]] = None, video: Optional[str] = None,
-                cameras: Optional[str] = None, views: Optional[int] = None, device: str = "auto",
+def reconstruct(ckpt: str, out: str, images: Sequence[str] | None = None, video: str | None = None,
+                cameras: str | None = None, views: int | None = None, device: str = "auto",
                 max_frames: int = MAX_FRAMES, timeout: float = 60.0) -> Reconstruction:
     """Run the whole reconstruction (module doc) and write OUT; raises ReconstructError for bad input."""
     from cadrecon.reconstruct.cameras import normalize_cameras
@@ -330,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     """The command line (module doc); exits with 0, 2 or 3."""
     options = vars(build_parser().parse_args(argv))
     log_to_stderr()  # the one handler of cadrecon's loggers: each line printed once

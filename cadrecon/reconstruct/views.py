@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Optional, Tuple
 
 import numpy as np
 
@@ -61,8 +60,8 @@ class PreparedView:
     image: np.ndarray  # (S, S, 3) uint8, background white
     intrinsics: np.ndarray  # (3, 3) pixels of ``image``
     rotation: np.ndarray  # (3, 3) Q: virtual camera from source camera (identity without a camera)
-    box: Tuple[int, int, int, int]  # object box in the source frame: x0, y0, x1, y1 (exclusive)
-    background: Optional[Background]  # None where an alpha channel gave the mask
+    box: tuple[int, int, int, int]  # object box in the source frame: x0, y0, x1, y1 (exclusive)
+    background: Background | None  # None where an alpha channel gave the mask
 
     def extrinsics(self, source_extrinsics: np.ndarray) -> np.ndarray:
         """The source camera's (3, 4) camera-from-world -> the view's: [Q R | Q t]."""
@@ -93,7 +92,7 @@ def on_white(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return np.clip(image.astype(np.float32) * a + 255.0 * (1.0 - a) + 0.5, 0, 255).astype(np.uint8)
 
 
-def object_box(mask: np.ndarray) -> Optional[Tuple[int, int, int, int]]:
+def object_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     """(x0, y0, x1, y1), x1/y1 exclusive, of the foreground of an (H, W) bool mask; None if empty."""
     from scipy import ndimage
 
@@ -132,7 +131,7 @@ def rotation_to_optical_axis(direction: np.ndarray) -> np.ndarray:
     return np.eye(3) + sine * cross + (1.0 - cosine) * cross @ cross
 
 
-def _resized(image: np.ndarray, intrinsics: np.ndarray, scale: float) -> Tuple[np.ndarray, np.ndarray]:
+def _resized(image: np.ndarray, intrinsics: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """Downscale with antialiasing; intrinsics follow with pixel centres kept (as ``resize_views``)."""
     from PIL import Image
 
@@ -164,8 +163,8 @@ def _warp(image: np.ndarray, target_from_source: np.ndarray, size: int) -> np.nd
     return np.asarray(warped)
 
 
-def prepare_view(frame: Frame, size: int, intrinsics: Optional[np.ndarray] = None,
-                 fill: float = TRAINING_BOX_FILL) -> Optional[PreparedView]:
+def prepare_view(frame: Frame, size: int, intrinsics: np.ndarray | None = None,
+                 fill: float = TRAINING_BOX_FILL) -> PreparedView | None:
     """One frame -> a ``size`` x ``size`` view (module doc); None when no object is found in it.
 
     ``intrinsics``: the frame's (3, 3) camera in pixels of ``frame.image``; None without a camera.

@@ -4,7 +4,8 @@ The torch pose algebra (VGGT's pose encoding) lives in `cadrecon.render.pose_enc
 imported here, so that rendering needs no torch.
 """
 
-from cadrecon.render.renderers import RENDERERS, RenderResult, RendererUnavailable, Shading, build_renderer
+from cadrecon.render.renderers import RENDERERS, RendererUnavailable, RenderResult, Shading, build_renderer
 from cadrecon.render.trajectory import HandheldOrbit, Trajectory
 
-__all__ = ["RENDERERS", "HandheldOrbit", "RenderResult", "RendererUnavailable", "Shading", "Trajectory", "build_renderer"]
+__all__ = ["RENDERERS", "HandheldOrbit", "RenderResult", "RendererUnavailable", "Shading", "Trajectory",
+           "build_renderer"]

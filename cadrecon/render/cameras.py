@@ -8,7 +8,7 @@ of the cameras made here is (W/2, H/2), the point VGGT's pose decoding assumes.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -17,7 +17,7 @@ same cameras there and back.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

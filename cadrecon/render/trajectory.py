@@ -14,8 +14,9 @@ which records every per-frame value, so the cameras can be rebuilt exactly from 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -77,7 +78,7 @@ class Trajectory:
         return record
 
     @classmethod
-    def from_dict(cls, record: dict[str, Any]) -> "Trajectory":
+    def from_dict(cls, record: dict[str, Any]) -> Trajectory:
         """Inverse of `to_dict`; raises ValueError naming missing or unknown keys."""
         names = {f.name for f in fields(cls)}
         missing, unknown = names - set(record) - {"settings"}, set(record) - names
@@ -119,7 +120,8 @@ class HandheldOrbit:
                 f"{self.elevation_jitter_deg} deg) does not fit in elevation_limits_deg {self.elevation_limits_deg}"
             )
         if not 0.0 <= self.azimuth_step_jitter < 1.0:
-            raise ValueError(f"azimuth_step_jitter must be in [0, 1) so the orbit never reverses, got {self.azimuth_step_jitter}")
+            raise ValueError("azimuth_step_jitter must be in [0, 1) so the orbit never reverses, "
+                             f"got {self.azimuth_step_jitter}")
         if not 0.0 < self.orbit_fraction <= 1.0:
             raise ValueError(f"orbit_fraction must be in (0, 1], got {self.orbit_fraction}")
         if not 0.0 < self.fill < 1.0:

@@ -5,6 +5,7 @@ spread over the sequence), ``gad`` (the paper's geometry-aware deterministic sel
 Only numpy is imported here.
 """
 
+from cadrecon.selection import baselines, gad  # noqa: F401  (register the entries)
 from cadrecon.selection.base import (
     SELECTION,
     ViewCandidates,
@@ -12,7 +13,6 @@ from cadrecon.selection.base import (
     build_policy,
     select_views,
 )
-from cadrecon.selection import baselines, gad  # noqa: F401  (register the entries)
 from cadrecon.selection.baselines import RandomSelection, UniformSelection
 from cadrecon.selection.gad import GeometryAwareSelection
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import zlib
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping, Optional
+from typing import Any
 
 import numpy as np
 
@@ -24,9 +25,9 @@ class ViewCandidates:
     """
 
     images: np.ndarray
-    intrinsics: Optional[np.ndarray] = None
-    extrinsics: Optional[np.ndarray] = None
-    masks: Optional[np.ndarray] = None
+    intrinsics: np.ndarray | None = None
+    extrinsics: np.ndarray | None = None
+    masks: np.ndarray | None = None
     key: str = ""
 
     def __post_init__(self) -> None:
@@ -88,8 +89,8 @@ def build_policy(spec: str | Mapping[str, Any]) -> ViewSelectionPolicy:
     return SELECTION.build(arguments.pop("name"), **arguments)
 
 
-def select_views(policy: str, images: np.ndarray, intrinsics: Optional[np.ndarray],
-                 extrinsics: Optional[np.ndarray], k: int, *, masks: Optional[np.ndarray] = None,
+def select_views(policy: str, images: np.ndarray, intrinsics: np.ndarray | None,
+                 extrinsics: np.ndarray | None, k: int, *, masks: np.ndarray | None = None,
                  sample_id: str = "", **policy_kwargs: Any) -> list[int]:
     """One-call form: build ``policy`` with ``policy_kwargs`` and choose ``k`` of the frames."""
     frames = ViewCandidates(images, intrinsics, extrinsics, masks, key=sample_id)

@@ -29,8 +29,8 @@ choice is then quality plus spread over time.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Dict, Sequence, Tuple
 
 import numpy as np
 
@@ -55,7 +55,7 @@ def _unit_image(image: np.ndarray, index: int) -> np.ndarray:
     return image
 
 
-def quality_terms(frames: ViewCandidates, background_tolerance: float = 0.02) -> Dict[str, np.ndarray]:
+def quality_terms(frames: ViewCandidates, background_tolerance: float = 0.02) -> dict[str, np.ndarray]:
     """Q_sharpness, Q_entropy, Q_foreground of every frame, each (V,) in [0, 1].
 
     Frames are processed one at a time so a long video never sits in memory as floats.
@@ -97,7 +97,7 @@ class CameraLayout:
     azimuths: np.ndarray  # (V,) radians around ``up`` through ``target``
 
     @classmethod
-    def from_extrinsics(cls, extrinsics: np.ndarray) -> "CameraLayout":
+    def from_extrinsics(cls, extrinsics: np.ndarray) -> CameraLayout:
         extrinsics = np.asarray(extrinsics, dtype=np.float64)
         rotations, translations = extrinsics[:, :, :3], extrinsics[:, :, 3]  # (V,3,3), (V,3)
         centers = -np.einsum("vji,vj->vi", rotations, translations)  # -R^T t
@@ -128,7 +128,7 @@ class CameraLayout:
             azimuths = np.arctan2(radial @ e2, radial @ e1)
         return cls(centers, axes, target, up, azimuths)
 
-    def differences(self) -> Dict[str, np.ndarray]:
+    def differences(self) -> dict[str, np.ndarray]:
         """Pairwise normalized differences, each (V, V) in [0, 1]: axis, center, azimuth."""
         axis = np.arccos(np.clip(self.axes @ self.axes.T, -1.0, 1.0)) / np.pi
         baseline = np.linalg.norm(self.centers[:, None] - self.centers[None], axis=2)
@@ -169,9 +169,9 @@ class GeometryAwareSelection(ViewSelectionPolicy):
     """
 
     def __init__(self, lambda_c: float = 0.50, lambda_q: float = 0.35, lambda_r: float = 0.15,
-                 coverage_weights: Tuple[float, float, float] = (1.0, 1.0, 1.0),
-                 quality_weights: Tuple[float, float, float] = (1.0, 1.0, 1.0),
-                 redundancy_weights: Tuple[float, float, float] = (1.0, 1.0, 1.0),
+                 coverage_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+                 quality_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+                 redundancy_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
                  redundancy_radius: float = 0.25, background_tolerance: float = 0.02) -> None:
         for name, value in (("lambda_c", lambda_c), ("lambda_q", lambda_q), ("lambda_r", lambda_r)):
             if value < 0:
@@ -185,7 +185,7 @@ class GeometryAwareSelection(ViewSelectionPolicy):
         self.redundancy_radius = float(redundancy_radius)
         self.background_tolerance = float(background_tolerance)
 
-    def _evidence(self, frames: ViewCandidates) -> tuple[Dict[str, np.ndarray], Dict[str, np.ndarray]]:
+    def _evidence(self, frames: ViewCandidates) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Per-frame quality terms (V,) and pairwise differences (V, V) of the coverage terms."""
         quality = quality_terms(frames, self.background_tolerance)
         if frames.has_cameras:
@@ -194,8 +194,8 @@ class GeometryAwareSelection(ViewSelectionPolicy):
             differences = {TEMPORAL_TERM: temporal_differences(frames.num_views)}
         return quality, differences
 
-    def _terms(self, quality: Dict[str, np.ndarray], differences: Dict[str, np.ndarray],
-               selected: Sequence[int]) -> Dict[str, np.ndarray]:
+    def _terms(self, quality: dict[str, np.ndarray], differences: dict[str, np.ndarray],
+               selected: Sequence[int]) -> dict[str, np.ndarray]:
         num_views = len(quality["sharpness"])
         terms = {f"Q_{name}": quality[name] for name in QUALITY_TERMS}
         terms["Q"] = sum(w * quality[name] for w, name in zip(self.quality_weights, QUALITY_TERMS))
@@ -215,7 +215,7 @@ class GeometryAwareSelection(ViewSelectionPolicy):
         terms["score"] = self.lambda_c * terms["C"] + self.lambda_q * terms["Q"] - self.lambda_r * terms["R"]
         return terms
 
-    def terms(self, frames: ViewCandidates, selected: Sequence[int]) -> Dict[str, np.ndarray]:
+    def terms(self, frames: ViewCandidates, selected: Sequence[int]) -> dict[str, np.ndarray]:
         """Every term of Delta(i | selected) for every candidate i, each (V,): ``C``, ``Q``, ``R``,
         their parts ``C_axis`` ... (or ``C_temporal`` without cameras) and ``score`` = Delta."""
         return self._terms(*self._evidence(frames), selected)

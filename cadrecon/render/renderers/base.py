@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol, Sequence
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -58,7 +59,7 @@ class Renderer(Protocol):
 
     def render(
         self,
-        mesh: "trimesh.Trimesh",
+        mesh: trimesh.Trimesh,
         intrinsics: np.ndarray,
         extrinsics: np.ndarray,
         size: Sequence[int],
@@ -71,7 +72,7 @@ RENDERERS: Registry[Renderer] = Registry("renderer")
 
 
 def check_render_inputs(
-    mesh: "trimesh.Trimesh", intrinsics: np.ndarray, extrinsics: np.ndarray, size: Sequence[int]
+    mesh: trimesh.Trimesh, intrinsics: np.ndarray, extrinsics: np.ndarray, size: Sequence[int]
 ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Validate render arguments; returns float64 (V, 3, 3), (V, 3, 4) and (H, W)."""
     intrinsics = np.asarray(intrinsics, dtype=np.float64)
@@ -84,7 +85,8 @@ def check_render_inputs(
         raise ValueError(f"{len(intrinsics)} intrinsics for {len(extrinsics)} extrinsics")
     if not (np.isfinite(intrinsics).all() and np.isfinite(extrinsics).all()):
         raise ValueError("cameras contain non-finite values")
-    if np.any(intrinsics[:, 0, 1] != 0) or np.any(intrinsics[:, 2] != (0.0, 0.0, 1.0)) or np.any(intrinsics[:, 1, 0] != 0):
+    skewed = np.any(intrinsics[:, 0, 1] != 0) or np.any(intrinsics[:, 1, 0] != 0)
+    if skewed or np.any(intrinsics[:, 2] != (0.0, 0.0, 1.0)):
         raise ValueError("intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
     if len(size) != 2 or int(size[0]) <= 0 or int(size[1]) <= 0:
         raise ValueError(f"size must be positive (H, W), got {tuple(size)}")

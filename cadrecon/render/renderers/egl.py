@@ -16,15 +16,16 @@ from __future__ import annotations
 
 import os
 import warnings
-from typing import TYPE_CHECKING, Any, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cadrecon.render.cameras import bounding_sphere
 from cadrecon.render.renderers.base import (
     RENDERERS,
-    RenderResult,
     RendererUnavailable,
+    RenderResult,
     Shading,
     check_render_inputs,
 )
@@ -115,7 +116,8 @@ class EglRenderer:
     """moderngl/EGL rasteriser (~250 views/s at 512^2 on two CPU cores with llvmpipe).
 
     ``device_index`` picks the EGL device; by default the ``LOCAL_RANK`` of the rendering process
-    (read when it creates its context), so each process of a multi-GPU node uses its own GPU. Where no EGL context can be created
+    (read when it creates its context), so each process of a multi-GPU node uses its own GPU.
+    Where no EGL context can be created
     (no libEGL, no such device), it warns once and renders with `RaycastRenderer` instead, unless
     ``fallback_to_raycast`` is False, in which case it raises `RendererUnavailable`.
     """
@@ -140,7 +142,8 @@ class EglRenderer:
 
     def __getstate__(self) -> dict[str, Any]:
         # GL objects belong to the process that made them; a copy starts without them.
-        return {"shading": self.shading, "device_index": self.device_index, "fallback_to_raycast": self.fallback_to_raycast}
+        return {"shading": self.shading, "device_index": self.device_index,
+                "fallback_to_raycast": self.fallback_to_raycast}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
@@ -185,7 +188,8 @@ class EglRenderer:
         height, width = size
         context = self._context
         self._framebuffer = context.framebuffer(
-            color_attachments=[context.renderbuffer((width, height), 4), context.renderbuffer((width, height), 1, dtype="f4")],
+            color_attachments=[context.renderbuffer((width, height), 4),
+                               context.renderbuffer((width, height), 1, dtype="f4")],
             depth_attachment=context.depth_renderbuffer((width, height)),
         )
         self._framebuffer_size = size
@@ -201,7 +205,7 @@ class EglRenderer:
 
     def render(
         self,
-        mesh: "trimesh.Trimesh",
+        mesh: trimesh.Trimesh,
         intrinsics: np.ndarray,
         extrinsics: np.ndarray,
         size: Sequence[int],

@@ -7,7 +7,8 @@ flat shading.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Sequence
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,7 +36,7 @@ class RaycastRenderer:
 
     def render(
         self,
-        mesh: "trimesh.Trimesh",
+        mesh: trimesh.Trimesh,
         intrinsics: np.ndarray,
         extrinsics: np.ndarray,
         size: Sequence[int],
