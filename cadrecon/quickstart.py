@@ -127,7 +127,8 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
     shards = out / "deepcad_shards"
     run_group("data", ["build", "--source", "deepcad", "--root", str(cad_json), "--views", "36", "--size", "112",
                        "--split-fractions", "0", "0", "1", "--workers", str(workers), "-o", str(shards)])
-    datamodule = ShardDataModule(**{**cli.datamodule.hparams, "root": str(shards)})
+    arguments = {k: v for k, v in cli.datamodule.hparams.items() if not k.startswith("_")}  # not the CLI's own
+    datamodule = ShardDataModule(**{**arguments, "root": str(shards)})
     # its own trainer and folder, so the synthetic test's test_metrics.json stays as it is
     trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                          enable_model_summary=False, default_root_dir=str(out / "deepcad"),

@@ -11,7 +11,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1200
+  max_steps: 3000
   max_epochs: -1
   val_check_interval: 1.0
   check_val_every_n_epoch: 1
@@ -44,7 +44,7 @@ model:
     - {name: depth, weight: 1.0}
   lr: 0.001
   weight_decay: 0.05
-  warmup_steps: 100
+  warmup_steps: 150
 data:
   root: runs/pretrain/shards
   batch_size: 8

@@ -1,8 +1,9 @@
-# The CPU quickstart: the paper's architecture at toy size, trained from scratch on the
-# synthetic benchmark (`cadrecon quickstart` builds it). Same code path as configs/full.yaml;
-# sizes differ (a 2-layer VGGT-style backbone, 64 wide, conv patch embed, no pretrained weights,
-# so fine-tuned fully rather than with LoRA; 112 px views; a small decoder), and two choices for
-# a model trained for minutes, both marked below: Gaussian argument targets, buildable decoding.
+# The CPU quickstart: the paper's recipe at toy size on the synthetic benchmark (`cadrecon
+# quickstart` builds it). Same code path as configs/full.yaml; sizes differ (a 2-layer
+# VGGT-style backbone, 64 wide, conv patch embed, initialised from cadrecon's own geometric
+# prior, cadrecon:quickstart, made by `cadrecon pretrain -c configs/pretrain.yaml`; 112 px
+# views; a small decoder), and two choices for a model trained for minutes, both marked below:
+# Gaussian argument targets, buildable decoding.
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -31,7 +32,10 @@ model:
     depth: 2
     num_heads: 4
     gradient_checkpointing: false
-  finetune: full
+  # the shipped prior (cadrecon/priors/quickstart.pt; its provenance in quickstart.json)
+  backbone_checkpoint: cadrecon:quickstart
+  finetune: lora
+  lora_rank: 8
   camera_input: true
   camera_decoder: true
   camera_encoder_kwargs:

@@ -115,12 +115,13 @@ def test_the_paper_scale_sweep_trains_the_full_model_once(plans):
 def test_sweeping_every_table_together_trains_each_distinct_model_once(resolver, tmp_path):
     plan = plan_sweep([load_ablation(p) for p in ABLATIONS], "paper", tmp_path, resolver=resolver)
     trained = [s.name for s in plan.steps if s.trains]
-    # the full model, SFT, no camera, camera input only, max, mean, DeepCAD*, DeepCAD-Mv
-    assert len(trained) == 8 and len({fingerprint(plan.step(n).fit_config) for n in trained}) == 8
+    # the full model, SFT, SFT from scratch, the prior frozen, no camera, camera input only, max,
+    # mean, DeepCAD*, DeepCAD-Mv
+    assert len(trained) == 10 and len({fingerprint(plan.step(n).fit_config) for n in trained}) == 10
     assert plan.step("lora").source == plan.step("ours").source == plan.step("views_3").source
     assert plan.step(plan.step("lora").source).trains
     assert len(plan.steps) == len({n for p in ABLATIONS for n in load_ablation(p).variants})
-    assert plan.steps[:8] == [plan.step(n) for n in trained]  # cluster tasks that train come first
+    assert plan.steps[:10] == [plan.step(n) for n in trained]  # cluster tasks that train come first
 
 
 def test_a_name_means_one_config_across_files(tmp_path, resolver):

@@ -178,3 +178,36 @@ def test_depth_loss_is_zero_for_a_perfect_confident_prediction_and_ignores_backg
     off[0, 0, 3, 3] += 1.0
     parts = loss(off, torch.ones_like(depths), depths, view_mask)
     assert parts["reg"] == pytest.approx(1 / 16) and parts["grad"] > 0
+
+
+def test_the_shipped_prior_loads_strictly_and_reproduces_its_recorded_output() -> None:
+    import json
+
+    from cadrecon.models import backbones
+    from cadrecon.models.backbones.checkpoint import SHIPPED_DIR, shipped_prior
+    from cadrecon.models.pretrain import reference_output
+
+    path = shipped_prior("cadrecon:quickstart")
+    assert path.stat().st_size <= 20 * 2**20
+    record = json.loads((SHIPPED_DIR / "quickstart.json").read_text())
+    backbone = backbones.build(record["backbone"], **{**record["backbone_kwargs"], "output_layers": None})
+    report = load_backbone_weights(backbone, "cadrecon:quickstart")  # strict: every key, every shape
+    assert report.prefix == "aggregator." and set(report.ignored_parts()) == {"camera_head", "depth_head"}
+    expected = record["reference_output"]
+    got = reference_output(backbone, record["backbone_kwargs"]["img_size"])
+    assert got["last_layer_shape"] == expected["last_layer_shape"]
+    np.testing.assert_allclose(got["last_layer_first"], expected["last_layer_first"], rtol=1e-4, atol=1e-6)
+    assert got["last_layer_abs_mean"] == pytest.approx(expected["last_layer_abs_mean"], rel=1e-5)
+    # the quickstart names it, with the same backbone
+    import yaml
+
+    config = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml").read_text())
+    assert config["model"]["backbone_checkpoint"] == "cadrecon:quickstart"
+    assert config["model"]["backbone_kwargs"] == record["backbone_kwargs"]
+
+
+def test_an_unknown_shipped_prior_is_named_with_the_known_ones() -> None:
+    from cadrecon.models.backbones.checkpoint import shipped_prior
+
+    with pytest.raises(FileNotFoundError, match="cadrecon:nope.*known: cadrecon:quickstart"):
+        shipped_prior("cadrecon:nope")

@@ -6,6 +6,8 @@ trainer:
   check_val_every_n_epoch: 1
   enable_progress_bar: false
 model:
+  # a backbone this small has no shipped prior: it starts from random weights
+  backbone_checkpoint: null
   backbone_kwargs:
     img_size: 56
     patch_embed: conv
