@@ -40,8 +40,10 @@ def plans(resolver, tmp_path_factory):
 
 
 def _value(config: dict, dotted: str):
+    """The value at ``dotted``; None where the resolved config leaves the key out (it dumps a
+    None argument, e.g. ``model.backbone_checkpoint: null``, by omitting it)."""
     for part in dotted.split("."):
-        config = config[part]
+        config = config.get(part) if isinstance(config, dict) else None
     return config
 
 
