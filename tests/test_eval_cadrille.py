@@ -169,3 +169,30 @@ def test_prediction_writer_writes_deepcads_result_files(deepcad_fixtures: Path, 
     np.testing.assert_array_equal(out_vec[3:, 0], 3)  # EOS after the prediction's own rows
     report = evaluate_results(tmp_path / "results", progress=False)
     assert report["n"] == 2 and report["acc_cmd"] < 1.0
+
+
+class _Part:
+    """A stand-in for a trimesh part whose boolean gives a set intersection volume."""
+
+    def __init__(self, volume: float, common: float) -> None:
+        self.volume, self.common = volume, common
+
+    def split(self):
+        return [self]
+
+    def intersection(self, other):
+        return _Part(self.common, self.common)
+
+
+@pytest.mark.parametrize("common, expected", [(-6.9e-13, (0.0, None)), (0.25, (0.25 / 1.75, None))])
+def test_iou_round_off_of_an_empty_intersection_is_zero(common, expected) -> None:
+    # measured on a test-time prediction: an empty intersection came back as -6.9e-13, which
+    # the IoU metric refused (IoU must be >= 0)
+    iou, reason = volumetric_iou(_Part(1.0, common), _Part(1.0, common))
+    assert (iou, reason) == (pytest.approx(expected[0]), expected[1])
+
+
+@pytest.mark.parametrize("common, words", [(float("nan"), "non-finite"), (-0.5, "inside-out")])
+def test_iou_of_a_non_finite_or_negative_intersection_is_undefined_with_its_reason(common, words) -> None:
+    iou, reason = volumetric_iou(_Part(1.0, common), _Part(1.0, common))
+    assert iou is None and words in reason

@@ -139,9 +139,18 @@ def volumetric_iou(gt_mesh, pred_mesh) -> tuple[float | None, str | None]:
     # is kept so that it can be seen
     except Exception as exc:  # noqa: BLE001
         return None, f"boolean failed: {type(exc).__name__}: {exc}"
+    if not np.isfinite(intersection):
+        return None, f"the boolean gave a non-finite intersection volume ({intersection})"
     if not union > 0:
         return None, "empty union (no watertight part on either side)"
-    return float(intersection / union), None
+    iou = float(intersection / union)
+    if iou < 0:
+        # an empty intersection comes back as round-off (measured: -6.9e-13); a clearly negative
+        # volume is an inside-out part, for which the IoU means nothing
+        if iou > -1e-9:
+            return 0.0, None
+        return None, f"negative intersection volume {intersection:.3g} (an inside-out part)"
+    return iou, None
 
 
 def shape_seed(seed: int, shape_id: str) -> int:
