@@ -146,8 +146,9 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     """Run the five steps; returns the content of ``metrics.json``. With ``deepcad_json`` (a
     DeepCAD cad_json folder) the same checkpoint and baselines are also scored on those models."""
     from cadrecon.cli import run_group
-    from cadrecon.errors import check_output_dir, strict_json_value
+    from cadrecon.errors import check_output_dir
     from cadrecon.eval.report import Report, Table, write_report
+    from cadrecon.io import read_json, write_json_atomic
     from cadrecon.train import resume_checkpoint, run_lightning_cli
 
     config_path = Path(config) if config else DEFAULT_CONFIG
@@ -212,8 +213,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                             {"VGGT-CAD (quickstart)": real["model"], "Most common training program": real["baseline"],
                              "Nearest training model by its views": real["retrieval"]}, columns=REPORTED))
     result["details"]["wall_s"] = round(time.time() - started, 1)
-    (out / "metrics.json").write_text(json.dumps(strict_json_value(result), indent=2, allow_nan=False))
-    manifest = json.loads((shards / "manifest.json").read_text())
+    write_json_atomic(out / "metrics.json", result)
+    manifest = read_json(shards / "manifest.json", "manifest")
     report = Report(
         title="cadrecon quickstart: synthetic benchmark",
         intro=(f"{sum(manifest['counts'].values())} synthetic models (seed {seed}), 36 posed 112 px views "

@@ -60,8 +60,9 @@ from typing import Any
 import yaml
 
 from cadrecon.errors import check_output_dir
-from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json, variant_dirs, write_json
+from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_run_json, variant_dirs
 from cadrecon.eval.tables import TableSpec, TableSpecError
+from cadrecon.io import DocumentError, read_yaml, write_json_atomic
 
 log = logging.getLogger("cadrecon.sweep")
 
@@ -69,7 +70,7 @@ LAUNCHERS = ("local", "print", "slurm")
 VARIANT_KEYS = {"train", "test", "checkpoint_from"}
 
 
-class AblationError(ValueError):
+class AblationError(DocumentError):
     """An ablation file is malformed or a variant's config does not resolve; names file and key."""
 
 
@@ -107,22 +108,10 @@ def _overrides(value: Any, where: str) -> dict[str, Any]:
     return dict(value)
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise AblationError(f"ablation file not found: {path}") from None
-    except yaml.YAMLError as error:
-        raise AblationError(f"{path} is not valid YAML: {error}") from None
-    if not isinstance(data, dict):
-        raise AblationError(f"{path} must hold a mapping, got {type(data).__name__}")
-    return data
-
-
 def load_ablation(path: str | Path) -> Ablation:
     """Read and check an ablation file (paths in it are relative to the file)."""
     path = Path(path)
-    data = _read_yaml(path)
+    data = read_yaml(path, "ablation file", AblationError)
     unknown = set(data) - {"base", "table", "variants", "variants_from", "gallery"}
     if unknown:
         raise AblationError(f"{path}: unknown top-level keys {sorted(unknown)}")
@@ -408,7 +397,7 @@ def _dump(config: Mapping[str, Any]) -> str:
 
 
 def _record(paths: VariantPaths) -> dict[str, Any]:
-    return read_json(paths.record) if paths.record.is_file() else {}
+    return read_run_json(paths.record) if paths.record.is_file() else {}
 
 
 def _checkpoint_in(directory: Path) -> Path | None:
@@ -443,17 +432,17 @@ def _tail(path: Path, lines: int = 25) -> str:
 def rebuild_summary(out: Path, ablations: Sequence[Ablation] = (), scale: str | None = None) -> dict[str, Any]:
     """DIR/sweep.json from the variant folders, keeping the tables of earlier sweeps into DIR."""
     summary_path = out / SWEEP_FILE
-    summary = read_json(summary_path) if summary_path.is_file() else {"tables": {}}
+    summary = read_run_json(summary_path) if summary_path.is_file() else {"tables": {}}
     for ablation in ablations:
         summary["tables"][ablation.name] = {**ablation.table.to_dict(), "ablation": str(ablation.path.resolve()),
                                             "scale": scale, "gallery": ablation.gallery}
     variants = {}
     for name, paths in variant_dirs(out).items():
         record = _record(paths)
-        record["metrics"] = read_json(paths.metrics) if paths.metrics.is_file() else None
+        record["metrics"] = read_run_json(paths.metrics) if paths.metrics.is_file() else None
         variants[name] = record
     summary["variants"] = variants
-    write_json(summary_path, summary)
+    write_json_atomic(summary_path, summary, sort_keys=True)
     return summary
 
 
@@ -511,7 +500,7 @@ class LocalRunner:
     def _update(self, step: Step, **fields: Any) -> dict[str, Any]:
         paths = self._paths(step.name)
         record = {**_record(paths), **fields}
-        write_json(paths.record, record)
+        write_json_atomic(paths.record, record, sort_keys=True)
         return record
 
     def _run_step(self, step: Step, prefix: str) -> str:
@@ -556,7 +545,7 @@ class LocalRunner:
         if step.trains and not _record(paths).get("checkpoint"):
             checkpoint = _checkpoint_in(paths.checkpoints)
             self._update(step, checkpoint=None if checkpoint is None else str(checkpoint))
-        self._write_metrics(step, read_json(written[-1]))
+        self._write_metrics(step, read_run_json(written[-1]))
         return "collected"
 
     def _fit(self, step: Step, paths: VariantPaths, prefix: str) -> Path:
@@ -604,7 +593,7 @@ class LocalRunner:
             raise StepFailed(f"cadrecon test wrote {len(written)} test_metrics.json under {paths.test_dir}, "
                              f"expected 1 (log: {paths.test_log})")
         self._update(step, test_s=round(time.time() - started, 1))
-        self._write_metrics(step, read_json(written[0]))
+        self._write_metrics(step, read_run_json(written[0]))
 
     def _write_metrics(self, step: Step, metrics: dict[str, Any]) -> None:
         key = json.dumps(step.test_config["model"], sort_keys=True, default=str)
@@ -614,7 +603,7 @@ class LocalRunner:
             except Exception as error:  # a count is a column of one table; the metrics stand without it
                 log.warning("%s: parameter count failed: %s", step.name, error)
                 self._params[key] = {}
-        write_json(self._paths(step.name).metrics, {**metrics, **self._params[key]})
+        write_json_atomic(self._paths(step.name).metrics, {**metrics, **self._params[key]}, sort_keys=True)
         self._update(step, status="done")
 
 
@@ -653,7 +642,7 @@ def _write_configs(plan: SweepPlan, step: Step, paths: VariantPaths) -> None:
               "test_fingerprint": fingerprint(step.test_config),
               "fit_fingerprint": fingerprint(step.fit_config) if step.trains else None}
     record.setdefault("status", "planned")
-    write_json(paths.record, record)
+    write_json_atomic(paths.record, record, sort_keys=True)
 
 
 def write_slurm(plan: SweepPlan, sweep_args: Sequence[str], nodes: int = 1) -> Path:

@@ -15,7 +15,7 @@ PACKAGE = Path(cadrecon.__file__).parent
 # shared utilities; ``cli`` reaches the stages above it only through import_module(name) strings.
 STAGES = ("cad", "render", "selection", "data", "metrics", "models", "eval", "reconstruct", "train", "pretrain",
           "sweep", "cli", "quickstart")
-SHARED = ("cadrecon", "registry", "logs", "errors")
+SHARED = ("cadrecon", "registry", "logs", "errors", "io")
 
 
 def stage_of(module: str) -> str:

@@ -63,6 +63,7 @@ import numpy as np
 from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT, ROW_WIDTH
 from cadrecon.data.sources import SPLITS, ModelRef, ModelSource, shard_key
 from cadrecon.errors import check_output_dir
+from cadrecon.io import read_json, temporaries, write_json_atomic
 
 if TYPE_CHECKING:
     from cadrecon.cad.mesh import Tessellation
@@ -348,26 +349,6 @@ class SampleJob:
 
 
 # ---------------------------------------------------------------------- files on disk
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    temp = path.with_name(path.name + TEMP_SUFFIX)
-    with open(temp, "wb") as stream:
-        stream.write(data)
-        stream.flush()
-        os.fsync(stream.fileno())
-    os.replace(temp, path)
-
-
-def _write_json(path: Path, value: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(value, indent=1, sort_keys=True) + "\n").encode("utf-8"))
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError, RecursionError) as error:  # RecursionError: nested too deeply
-        raise BuildError(f"cannot read {path}: {error}") from error
-
-
 def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
@@ -376,8 +357,8 @@ def _read_part_manifest(path: Path) -> dict[str, Any]:
     """A part manifest whose fields merge_manifests uses, each of its type; BuildError naming
     ``path`` otherwise. Shard names must be ``<split>-NNNNNN``: they become file names in the
     part's folder, never a path out of it."""
-    manifest = _read_json(path)
-    part = manifest.get("part") if isinstance(manifest, dict) else None
+    manifest = read_json(path, "part manifest", BuildError)
+    part = manifest.get("part")
     if not isinstance(part, dict):
         raise BuildError(f"{path}: not a part manifest (no 'part' object)")
     problems = []
@@ -401,8 +382,8 @@ def _read_part_manifest(path: Path) -> dict[str, Any]:
 
 def _read_shard_record(path: Path) -> dict[str, Any]:
     """A shard's record with its size and hash of the right types; BuildError naming ``path``."""
-    record = _read_json(path)
-    if not (isinstance(record, dict) and _is_count(record.get("bytes")) and isinstance(record.get("sha256"), str)):
+    record = read_json(path, "shard record", BuildError)
+    if not (_is_count(record.get("bytes")) and isinstance(record.get("sha256"), str)):
         raise BuildError(f"{path}: not a shard record (needs integer 'bytes' and string 'sha256')")
     return record
 
@@ -456,7 +437,7 @@ def _clear_leftovers(out: Path, shard: Shard, finished: bool) -> None:
     """Remove an interrupted run's temporary files of ``shard`` and, unless it is finished, the
     tar and record it may have left (a tar renamed just before the run died has no record)."""
     tar, record = out / shard.file_name, out / RECORDS_DIR / f"{shard.name}.json"
-    leftovers = [tar.with_name(tar.name + TEMP_SUFFIX), record.with_name(record.name + TEMP_SUFFIX)]
+    leftovers = [tar.with_name(tar.name + TEMP_SUFFIX), *temporaries(record)]
     for path in leftovers + ([] if finished else [tar, record]):
         path.unlink(missing_ok=True)
 
@@ -512,14 +493,14 @@ def _check_build_record(out: Path, build: dict[str, Any]) -> None:
     """A folder holds one build: a rerun (or another part) must use the same settings and source."""
     path = out / BUILD_RECORD
     if path.is_file():
-        previous = _read_json(path)
+        previous = read_json(path, "build record", BuildError)
         if previous != build:
             keys = sorted(k for k in set(previous) | set(build) if previous.get(k) != build.get(k))
             raise BuildError(f"{out} holds a build with other settings ({', '.join(keys)} differ: "
                              f"{ {k: previous.get(k) for k in keys} } there, { {k: build.get(k) for k in keys} } now); "
                              "use another folder or the same settings")
     else:
-        _write_json(path, build)
+        write_json_atomic(path, build, sort_keys=True)
 
 
 # -------------------------------------------------------------------------------- build
@@ -600,9 +581,9 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
                        "parent_cpu_s": round(time.process_time() - started_cpu, 3)}
     if parts > 1:
         manifest["part"] = {"index": part, "count": parts}
-        _write_json(out / _part_manifest_name(part), manifest)
+        write_json_atomic(out / _part_manifest_name(part), manifest, sort_keys=True)
     else:
-        _write_json(out / MANIFEST, manifest)
+        write_json_atomic(out / MANIFEST, manifest, sort_keys=True)
     models = manifest["models"]
     print(f"data build: {models[WRITTEN]} written, {models[REJECTED]} rejected, {models[FAILED]} failed "
           f"of {models['in']} models in {len(records)} shards -> {out}", file=sys.stderr)
@@ -624,7 +605,7 @@ def _commit_shard(out: Path, shard: Shard, outcomes: dict[str, ModelOutcome]) ->
         "renderers": dict(Counter(o.renderer for o in written)),
         **info,
     }
-    _write_json(out / RECORDS_DIR / f"{shard.name}.json", record)
+    write_json_atomic(out / RECORDS_DIR / f"{shard.name}.json", record, sort_keys=True)
     return record
 
 
@@ -706,14 +687,14 @@ def merge_manifests(folders: Sequence[str | Path], out: str | Path | None = None
             raise BuildError(f"shard {source} does not match its recorded SHA-256")
         if folder != out.resolve():
             _link_or_copy(source, out / source.name)
-            _write_json(out / RECORDS_DIR / f"{name}.json", record)
+            write_json_atomic(out / RECORDS_DIR / f"{name}.json", record, sort_keys=True)
         records.append(record)
     source_rejections = [e for e in parts[0][1][REJECTED] if e["stage"] == "source"]
     manifest = summarize(first["build"], records, source_rejections, plan)
     manifest["merged_from"] = {str(index): str(folder) for index, (folder, _) in sorted(parts.items())}
     if out.resolve() not in {f for f, _ in parts.values()}:
-        _write_json(out / BUILD_RECORD, first["build"])
-    _write_json(out / MANIFEST, manifest)
+        write_json_atomic(out / BUILD_RECORD, first["build"], sort_keys=True)
+    write_json_atomic(out / MANIFEST, manifest, sort_keys=True)
     models = manifest["models"]
     print(f"data merge: {count} parts, {len(records)} shards, {models[WRITTEN]} written, "
           f"{models[REJECTED]} rejected, {models[FAILED]} failed -> {out / MANIFEST}", file=sys.stderr)

@@ -15,6 +15,7 @@ import numpy as np
 
 from cadrecon.eval.report import GalleryItem
 from cadrecon.eval.runs import SweepDirError
+from cadrecon.io import read_yaml
 
 THUMBNAIL = 224  # px: the report shows thumbnails; full-size 518 px PNGs would bloat its HTML
 
@@ -58,15 +59,7 @@ def gallery_items(batch: dict[str, Any], programs: Sequence[np.ndarray], view_we
 def _run_sections(config: Path) -> dict[str, dict[str, Any]]:
     """The ``model``, ``data`` and ``trainer`` sections of a run's resolved config.yaml (every key
     filled, as the sweep writes it)."""
-    import yaml
-
-    try:
-        resolved = yaml.safe_load(Path(config).read_text())
-    except FileNotFoundError:
-        raise SweepDirError(f"{config} does not exist") from None
-    except yaml.YAMLError as error:
-        raise SweepDirError(f"{config} is not valid YAML: {error}") from None
-    sections = resolved if isinstance(resolved, dict) else {}
+    sections = read_yaml(config, "run config", SweepDirError)
     missing = [name for name in ("model", "data", "trainer") if not isinstance(sections.get(name), dict)]
     if missing:
         raise SweepDirError(f"{config} is not a resolved run config: no {', '.join(missing)} section")

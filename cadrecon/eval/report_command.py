@@ -21,8 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from cadrecon.eval.report import Figure, Report, Table, write_report
-from cadrecon.eval.runs import SweepDirError, load_sweep, write_json
+from cadrecon.eval.runs import SweepDirError, load_sweep
 from cadrecon.eval.tables import FilledTable, TableSpec, TableSpecError, fill_table, plot_png, to_report_table
+from cadrecon.io import write_json_atomic
 
 log = logging.getLogger("cadrecon.report")
 
@@ -123,8 +124,9 @@ def report(dirs: Sequence[str], out: str, paper: bool = False, gallery: int = 4,
                       gallery=items, appendix=appendix)
     paths = write_report(document, out_path)
     paths["json"] = out_path / "tables.json"
-    write_json(paths["json"], {f"{t.source} / {t.spec.name}": {"table": t.spec.name, "title": t.spec.title,
-                                                              "rows": t.to_dict()} for t in filled})
+    write_json_atomic(paths["json"], {f"{t.source} / {t.spec.name}": {"table": t.spec.name, "title": t.spec.title,
+                                                                     "rows": t.to_dict()} for t in filled},
+                      sort_keys=True)
     return paths
 
 

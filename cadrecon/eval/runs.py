@@ -15,16 +15,16 @@ tasks never race); ``sweep.json`` is rebuilt from them after every sweep.
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cadrecon.io import DocumentError, read_json
+
 SWEEP_FILE = "sweep.json"
 
 
-class SweepDirError(ValueError):
+class SweepDirError(DocumentError):
     """A sweep folder or one of its files is missing or unreadable; the message names it."""
 
 
@@ -48,25 +48,9 @@ class VariantPaths:
     test_log = property(lambda self: self.root / "test.log")
 
 
-def read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise SweepDirError(f"{path} does not exist") from None
-    except json.JSONDecodeError as error:
-        raise SweepDirError(f"{path} is not valid JSON: {error}") from None
-    if not isinstance(data, dict):
-        raise SweepDirError(f"{path} must hold a JSON object, got {type(data).__name__}")
-    return data
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write atomically: a reader (or a concurrent task) never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    temporary.replace(path)
+def read_run_json(path: Path) -> dict[str, Any]:
+    """A sweep's JSON file (sweep.json, run.json, metrics.json); SweepDirError naming it otherwise."""
+    return read_json(path, error=SweepDirError)
 
 
 def variant_dirs(sweep_dir: Path) -> dict[str, VariantPaths]:
@@ -81,11 +65,11 @@ def load_sweep(sweep_dir: str | Path) -> dict[str, Any]:
     cluster tasks are still finishing; ``config`` is the resolved config.yaml's text.
     """
     sweep_dir = Path(sweep_dir)
-    summary = read_json(sweep_dir / SWEEP_FILE)
+    summary = read_run_json(sweep_dir / SWEEP_FILE)
     variants = {}
     for name, paths in variant_dirs(sweep_dir).items():
-        record = read_json(paths.record)
-        record["metrics"] = read_json(paths.metrics) if paths.metrics.is_file() else {}
+        record = read_run_json(paths.record)
+        record["metrics"] = read_run_json(paths.metrics) if paths.metrics.is_file() else {}
         record["config"] = paths.config.read_text() if paths.config.is_file() else ""
         variants[name] = record
     tables = summary.get("tables")

@@ -12,7 +12,6 @@ Every choice the paper ablates is a constructor argument, so an ablation is a co
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -23,7 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
+from cadrecon.io import write_json_atomic
+from cadrecon.metrics.suite import ProgramMetrics
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
 from cadrecon.models.camera import CameraConditionDecoder, CameraConditionEncoder, camera_pose_encoding
@@ -284,11 +284,9 @@ class CadReconModule(pl.LightningModule):
             self._write_metrics_json("test", results)
 
     def _write_metrics_json(self, stage: str, results: Mapping[str, Tensor]) -> None:
-        root = Path(self.trainer.log_dir or self.trainer.default_root_dir)
-        root.mkdir(parents=True, exist_ok=True)
-        values = {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in results.items()}
-        path = root / f"{stage}_metrics.json"
-        path.write_text(json.dumps(values, indent=2, sort_keys=True))
+        path = Path(self.trainer.log_dir or self.trainer.default_root_dir) / f"{stage}_metrics.json"
+        # strict JSON: a metric with nothing to average (NaN) is written as null
+        write_json_atomic(path, {k.split("/", 1)[-1]: float(v) for k, v in results.items()}, sort_keys=True)
         log.info("wrote %s", path)
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:

@@ -16,7 +16,6 @@ loads the ``aggregator.`` part through the same strict loader as the official we
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -29,6 +28,7 @@ import torch
 from lightning.pytorch import Callback
 from torch import Tensor
 
+from cadrecon.io import write_json_atomic
 from cadrecon.models import backbones
 from cadrecon.models.camera import CameraConditionDecoder, camera_pose_encoding
 from cadrecon.models.depth_head import DepthHead
@@ -232,7 +232,6 @@ class ExportPrior(Callback):
                                  for part in PRIOR_PARTS},
                   "reference_output": reference_output(pl_module.aggregator, image_size)}
         side = path.with_suffix(".json")
-        side.with_name(side.name + ".tmp").write_text(json.dumps(record, indent=2, sort_keys=True))
-        side.with_name(side.name + ".tmp").replace(side)
+        write_json_atomic(side, record, sort_keys=True)
         log.info("wrote the prior %s (%d tensors, %.1f MB) and %s", path, len(state), size / 1e6, side)
 

@@ -50,7 +50,6 @@ object fills them as in training, so the same relation holds).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -60,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from cadrecon.io import read_json
 from cadrecon.reconstruct.errors import ReconstructError
 
 log = logging.getLogger(__name__)
@@ -180,17 +180,6 @@ def _size(width: Any, height: Any, what: str) -> tuple[int, int]:
             isinstance(v, (int, float)) and v > 0 and float(v).is_integer() for v in (width, height)):
         raise ReconstructError(f"{what}: width and height must be positive integers, got {width!r} x {height!r}")
     return int(width), int(height)
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ReconstructError(f"camera file {path}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ReconstructError(f"camera file {path}: cannot be read ({exc})") from exc
-    except RecursionError as exc:  # json's decoder recurses once per nesting level
-        raise ReconstructError(f"camera file {path}: JSON nested too deeply to be a camera file") from exc
 
 
 # ------------------------------------------------------------------------------ formats
@@ -402,7 +391,7 @@ def read_camera_file(path: str) -> CameraFile:
         raise ReconstructError(f"camera file {path}: no such file or folder")
     if location.name in ("cameras.txt", "images.txt"):
         return read_colmap(location.parent)
-    data = _read_json(location) if location.suffix.lower() == ".json" else None
+    data = read_json(location, "camera file", ReconstructError) if location.suffix.lower() == ".json" else None
     if isinstance(data, dict) and data.get("format") == OUR_FORMAT:
         return read_our_cameras(location, data)
     if isinstance(data, dict) and "format" not in data and isinstance(data.get("frames"), list) and data["frames"] \

@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from cadrecon.errors import check_output_dir, strict_json_value, usage_errors
+from cadrecon.errors import check_output_dir, usage_errors
+from cadrecon.io import write_json_atomic
 from cadrecon.logs import log_to_stderr
 from cadrecon.reconstruct.errors import ReconstructError
 from cadrecon.reconstruct.inputs import MAX_FRAMES
@@ -284,7 +285,7 @@ def reconstruct(ckpt: str, out: str, images: Sequence[str] | None = None, video:
         }
         summary["warnings"] = list(warnings.messages)
     # strict JSON: a value that overflowed (a camera scale, a timing) is null, never Infinity
-    (out_dir / "summary.json").write_text(json.dumps(strict_json_value(summary), indent=1, allow_nan=False) + "\n")
+    write_json_atomic(out_dir / "summary.json", summary)
     return Reconstruction(out=out_dir, program=program, summary=summary)
 
 

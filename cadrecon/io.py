@@ -1,0 +1,102 @@
+"""Reading and writing cadrecon's own documents: JSON/YAML mappings in, whole files out.
+
+Every reader raises one error type (``DocumentError``, a ValueError, so a command's error policy
+in ``cadrecon.errors`` prints it and exits 2) whose message names the file and what is wrong.
+Every writer writes a temporary file beside the target, flushes and fsyncs it, then renames it
+over the target: a crash or a full disk mid-write leaves the previous file whole, and a reader
+(a concurrent sweep task, a resumed build) never sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from cadrecon.errors import strict_json_value
+
+
+class DocumentError(ValueError):
+    """A JSON/YAML file that is missing, unreadable, not parseable or not a mapping."""
+
+
+def _read_text(path: Path, what: str, error: type[Exception]) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{what} {path} cannot be read: {exc}") from None
+
+
+def _mapping(data: Any, path: Path, what: str, kind: str, error: type[Exception]) -> dict[str, Any]:
+    if not isinstance(data, dict):
+        raise error(f"{what} {path} must hold a {kind}, got {type(data).__name__}")
+    return data
+
+
+def read_json(path: str | os.PathLike, what: str = "file",
+              error: type[Exception] = DocumentError) -> dict[str, Any]:
+    """The JSON object in ``path``; ``error`` (DocumentError or a caller's own class) naming the
+    file otherwise. ``what`` says what the file is in the message ("camera file", "manifest")."""
+    path = Path(path)
+    text = _read_text(path, what, error)
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise error(f"{what} {path} is not valid JSON: {exc}") from None
+    except RecursionError:  # json's decoder recurses once per nesting level
+        raise error(f"{what} {path}: JSON nested too deeply to be read") from None
+    return _mapping(data, path, what, "JSON object", error)
+
+
+def read_yaml(path: str | os.PathLike, what: str = "file",
+              error: type[Exception] = DocumentError) -> dict[str, Any]:
+    """The YAML mapping in ``path`` (``yaml.safe_load``: plain data, never objects); ``error``
+    naming the file otherwise."""
+    import yaml  # only the commands that read YAML pay for importing it
+
+    path = Path(path)
+    text = _read_text(path, what, error)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise error(f"{what} {path} is not valid YAML: {exc}") from None
+    except RecursionError:
+        raise error(f"{what} {path}: YAML nested too deeply to be read") from None
+    return _mapping(data, path, what, "mapping", error)
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
+    """Replace ``path`` by ``data`` (str as UTF-8) all at once: the old file stays whole if
+    anything fails before the rename. Missing folders above it are created."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    # in the same folder (os.replace is atomic only within one file system), named by process so
+    # that two processes writing the same file (sweep tasks) never share a temporary; opened
+    # plainly rather than by tempfile.mkstemp so that the file gets the usual umask permissions
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(temporary, "wb") as stream:
+            stream.write(payload)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def temporaries(path: str | os.PathLike) -> list[Path]:
+    """The temporaries ``write_atomic`` left beside ``path`` when a process died mid-write."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+def write_json_atomic(path: str | os.PathLike, value: Any, sort_keys: bool = False) -> None:
+    """``value`` as strict JSON (a non-finite float becomes null), indented by 2, written by
+    ``write_atomic``."""
+    text = json.dumps(strict_json_value(value), indent=2, sort_keys=sort_keys, allow_nan=False)
+    write_atomic(path, text + "\n")
