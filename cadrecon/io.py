@@ -45,7 +45,7 @@ def read_json(path: str | os.PathLike, what: str = "file",
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise error(f"{what} {path} is not valid JSON: {exc}") from None
+        raise error(f"{what} {path} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:  # json's decoder recurses once per nesting level
         raise error(f"{what} {path}: JSON nested too deeply to be read") from None
     return _mapping(data, path, what, "JSON object", error)

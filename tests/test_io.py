@@ -13,7 +13,7 @@ from cadrecon.io import DocumentError, read_json, read_yaml, temporaries, write_
 
 @pytest.mark.parametrize("reader, content, message", [
     (read_json, None, "does not exist"),
-    (read_json, "{not json", "is not valid JSON: Expecting property name"),
+    (read_json, "{not json", r"is not valid JSON \(line 1: Expecting property name"),
     (read_json, "[1, 2]", "must hold a JSON object, got list"),
     (read_json, "[" * 100000 + "]" * 100000, "JSON nested too deeply"),
     (read_json, b"\xff\xfe{}", "cannot be read"),

@@ -14,8 +14,9 @@ from conftest import ROOT
 
 from cadrecon.eval.report import Report, Table, write_report
 from cadrecon.eval.report_command import report
-from cadrecon.eval.runs import VariantPaths, write_json
+from cadrecon.eval.runs import VariantPaths
 from cadrecon.eval.tables import TableSpec, TableSpecError
+from cadrecon.io import write_json_atomic
 from cadrecon.sweep import load_ablation, rebuild_summary
 
 METRICS = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio")
@@ -33,8 +34,8 @@ def _fake_sweep(out: Path, tables=("views", "comparison")) -> dict[str, dict]:
             values = {k: float(rng.uniform(0.01, 0.99)) for k in METRICS}
             values["cd_median"] = None if name == "deepcad_mv" else values["cd_median"]  # every shape invalid
             metrics[name] = values
-            write_json(paths.metrics, values)
-            write_json(paths.record, {"variant": name, "status": "done", "trains": True, "source": name})
+            write_json_atomic(paths.metrics, values)
+            write_json_atomic(paths.record, {"variant": name, "status": "done", "trains": True, "source": name})
             paths.config.write_text(f"model:\n  aggregator: attention  # {name}\n")
         rebuild_summary(out, [ablation], "quickstart")
     return metrics
@@ -92,7 +93,7 @@ def test_views_table_is_transposed_with_its_plot(tmp_path):
 def test_missing_and_failed_runs_say_so(tmp_path):
     _fake_sweep(tmp_path / "sweep", tables=("comparison",))
     shutil.rmtree(tmp_path / "sweep" / "deepcad_single")
-    write_json(VariantPaths(tmp_path / "sweep" / "ours_single").record,
+    write_json_atomic(VariantPaths(tmp_path / "sweep" / "ours_single").record,
                {"variant": "ours_single", "status": "failed", "error": "cadrecon test failed (log: x)\nTraceback"})
     (tmp_path / "sweep" / "ours_single" / "metrics.json").unlink()
     md = report([str(tmp_path / "sweep")], str(tmp_path / "report"), gallery=0)["md"].read_text()

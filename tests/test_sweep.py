@@ -13,7 +13,8 @@ import yaml
 from conftest import ROOT
 
 from cadrecon import sweep as sweep_module
-from cadrecon.eval.runs import SWEEP_FILE, VariantPaths, read_json
+from cadrecon.eval.runs import SWEEP_FILE, VariantPaths
+from cadrecon.io import read_json
 from cadrecon.sweep import sweep
 
 QUICKSTART = ROOT / "configs" / "quickstart.yaml"
