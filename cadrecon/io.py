@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,16 +22,21 @@ class DocumentError(ValueError):
     """A JSON/YAML file that is missing, unreadable, not parseable or not a mapping."""
 
 
-def _read_text(path: Path, what: str, error: type[Exception]) -> str:
+def _read_mapping(path: str | os.PathLike, what: str, error: type[Exception], language: str, kind: str,
+                  parse: Callable[[str], Any], syntax_error: type[Exception],
+                  explain: Callable[[Any], str]) -> dict[str, Any]:
+    """The mapping ``parse`` finds in ``path``; ``error`` with ``what``, the file and the problem otherwise."""
+    path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        data = parse(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise error(f"{what} {path} does not exist") from None
+    except syntax_error as exc:
+        raise error(f"{what} {path} is not valid {language}{explain(exc)}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise error(f"{what} {path} cannot be read: {exc}") from None
-
-
-def _mapping(data: Any, path: Path, what: str, kind: str, error: type[Exception]) -> dict[str, Any]:
+    except RecursionError:  # the parsers recurse once per nesting level
+        raise error(f"{what} {path}: {language} nested too deeply to be read") from None
     if not isinstance(data, dict):
         raise error(f"{what} {path} must hold a {kind}, got {type(data).__name__}")
     return data
@@ -40,15 +46,8 @@ def read_json(path: str | os.PathLike, what: str = "file",
               error: type[Exception] = DocumentError) -> dict[str, Any]:
     """The JSON object in ``path``; ``error`` (DocumentError or a caller's own class) naming the
     file otherwise. ``what`` says what the file is in the message ("camera file", "manifest")."""
-    path = Path(path)
-    text = _read_text(path, what, error)
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise error(f"{what} {path} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    except RecursionError:  # json's decoder recurses once per nesting level
-        raise error(f"{what} {path}: JSON nested too deeply to be read") from None
-    return _mapping(data, path, what, "JSON object", error)
+    return _read_mapping(path, what, error, "JSON", "JSON object", json.loads, json.JSONDecodeError,
+                         lambda exc: f" (line {exc.lineno}: {exc.msg})")
 
 
 def read_yaml(path: str | os.PathLike, what: str = "file",
@@ -57,15 +56,8 @@ def read_yaml(path: str | os.PathLike, what: str = "file",
     naming the file otherwise."""
     import yaml  # only the commands that read YAML pay for importing it
 
-    path = Path(path)
-    text = _read_text(path, what, error)
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise error(f"{what} {path} is not valid YAML: {exc}") from None
-    except RecursionError:
-        raise error(f"{what} {path}: YAML nested too deeply to be read") from None
-    return _mapping(data, path, what, "mapping", error)
+    return _read_mapping(path, what, error, "YAML", "mapping", yaml.safe_load, yaml.YAMLError,
+                         lambda exc: f": {exc}")
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
