@@ -1,7 +1,9 @@
 """Reading and writing cadrecon's own documents: JSON/YAML mappings in, whole files out.
 
 Every reader raises one error type (``DocumentError``, a ValueError, so a command's error policy
-in ``cadrecon.errors`` prints it and exits 2) whose message names the file and what is wrong.
+in ``cadrecon.errors`` prints it and exits 2) whose message names the file and what is wrong; a
+stage with its own error class passes it instead (SweepDirError and AblationError subclass
+DocumentError; BuildError and ReconstructError keep their stage's type and the same message).
 Every writer writes a temporary file beside the target, flushes and fsyncs it, then renames it
 over the target: a crash or a full disk mid-write leaves the previous file whole, and a reader
 (a concurrent sweep task, a resumed build) never sees half a file.
