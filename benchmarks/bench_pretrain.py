@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import resource
 import statistics
@@ -64,6 +65,15 @@ def time_steps(module, loss_of, batch: dict, steps: int) -> tuple[float, float]:
     return statistics.median(cpu), statistics.median(wall)
 
 
+def machine() -> str:
+    """The CPU's model name where Linux tells it (platform.processor() is often empty)."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            return next(line.split(":", 1)[1].strip() for line in info if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.machine()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=5)
@@ -93,7 +103,7 @@ def main() -> None:
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     ratio = rows[0][2] / rows[1][2]
 
-    lines = [f"# Pretraining step cost ({datetime.date.today().isoformat()}, {platform.processor() or platform.machine()}, "
+    lines = [f"# Pretraining step cost ({datetime.date.today().isoformat()}, {machine()}, {os.cpu_count()} cores, "
              f"{torch.get_num_threads()} threads, torch {torch.__version__})", "",
              f"`python benchmarks/bench_pretrain.py --steps {options.steps} --batch {options.batch} --views {options.views}` "
              f"({options.batch} samples x {options.views} views x {size}^2 per step, synthetic batches)", "",

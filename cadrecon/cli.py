@@ -24,7 +24,7 @@ TOOL_GROUPS: dict[str, tuple[str, str]] = {
     "cad": ("cadrecon.cad.commands", "CAD programs: vectorize DeepCAD json, build solids, synthesize, statistics"),
     "render": ("cadrecon.render.commands", "pictures of CAD programs: previews"),
     "data": ("cadrecon.data.commands", "benchmark shards: build, merge manifests"),
-    "eval": ("cadrecon.eval.commands", "DeepCAD-protocol evaluation of result folders"),
+    "eval": ("cadrecon.eval.commands", "result folders by DeepCAD's protocol or cadrille's (IoU, unit-cube CD)"),
 }
 
 
