@@ -247,6 +247,12 @@ def test_slurm_two_nodes_of_four_gpus_with_shards_from_a_url(tmp_path, monkeypat
                         "SLURM_JOB_NAME": "cadrecon-paper", "SLURM_PROCID": "5", "SLURM_LOCALID": "1",
                         "SLURM_NODEID": "1", "SLURM_NODELIST": "gpu[01-02]"}.items():
         monkeypatch.setenv(name, value)
+    # SLURMEnvironment writes the job's main address and port into os.environ. Set, then removed
+    # through monkeypatch, they are undone after the test (left behind, they sent a later test's
+    # local DDP run looking for host gpu01, where it hung)
+    for name in ("MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     assert SLURMEnvironment.detect()
     environment = SLURMEnvironment()
     environment.validate_settings(num_devices=fit["trainer"]["devices"], num_nodes=fit["trainer"]["num_nodes"])
@@ -274,3 +280,11 @@ def test_slurm_two_nodes_of_four_gpus_with_shards_from_a_url(tmp_path, monkeypat
     assert fit_command[:2] == ["srun", "--kill-on-bad-exit=1"] and fit_command[4:6] == ["cadrecon.cli", "fit"]
     assert test_command[:5] == ["srun", "--nodes=1", "--ntasks=1", "--ntasks-per-node=1", "--kill-on-bad-exit=1"]
     assert test_command[-2:] == ["--trainer.devices=1", "--trainer.num_nodes=1"]
+
+
+def test_the_slurm_layout_check_leaves_no_main_address_behind(tmp_path, monkeypatch) -> None:
+    """Runs after the 2-node test (same file, in order): nothing of its SLURM job remains in the
+    environment that later subprocesses inherit."""
+    import os
+
+    assert "MASTER_ADDR" not in os.environ or os.environ["MASTER_ADDR"] != "gpu01"
