@@ -83,34 +83,34 @@ def gt_meshes(results: str, output: str) -> list:
     return failed
 
 
+def _add_result_folder_options(parser: argparse.ArgumentParser) -> None:
+    """The options both protocols take: the result folder, the JSON output, the build pool, the
+    sampling seed and the decoder."""
+    parser.add_argument("--results", required=True, help="folder of <id>_vec.h5 files (out_vec, gt_vec)")
+    parser.add_argument("-o", "--output", default=None, help="JSON file to write (default: JSON on stdout)")
+    parser.add_argument("--workers", type=int, default=2, help="build processes (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="point sampling seed (default: %(default)s)")
+    parser.add_argument("--timeout", type=float, default=60.0, help="seconds per shape (default: %(default)s)")
+    parser.add_argument("--strict", action="store_true",
+                        help="decode with cadrecon's strict decoder instead of DeepCAD's lenient one")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add this group's commands to ``cadrecon eval``."""
     parser = subparsers.add_parser("deepcad", help="DeepCAD protocol (ACC, Chamfer, invalid ratio) on a result folder",
                                    description=deepcad.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", required=True, help="folder of <id>_vec.h5 files (out_vec, gt_vec)")
     parser.add_argument("--gt-pc", dest="gt_pc", default=None,
                         help="GT point-cloud root, DeepCAD's pc_cad/<bucket>/<id>.ply layout (enables CD)")
-    parser.add_argument("-o", "--output", default=None, help="JSON file to write (default: JSON on stdout)")
-    parser.add_argument("--workers", type=int, default=2, help="build processes (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="point sampling seed (default: %(default)s)")
-    parser.add_argument("--timeout", type=float, default=60.0, help="seconds per shape (default: %(default)s)")
     parser.add_argument("--points", type=int, default=N_POINTS_EVAL,
                         help="points per side of the Chamfer distance (default: %(default)s)")
-    parser.add_argument("--strict", action="store_true",
-                        help="decode with cadrecon's strict decoder instead of DeepCAD's lenient one")
+    _add_result_folder_options(parser)
     parser.set_defaults(run=deepcad)
 
     parser = subparsers.add_parser("cadrille", help="cadrille protocol (IoU, unit-cube Chamfer, IR) on a result folder",
                                    description=cadrille.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", required=True, help="folder of <id>_vec.h5 files (out_vec, gt_vec)")
     parser.add_argument("--gt-mesh", dest="gt_mesh", required=True, help="folder of GT meshes <id>.stl (unit cube)")
-    parser.add_argument("-o", "--output", default=None, help="JSON file to write (default: JSON on stdout)")
-    parser.add_argument("--workers", type=int, default=2, help="build processes (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="point sampling seed (default: %(default)s)")
-    parser.add_argument("--timeout", type=float, default=60.0, help="seconds per shape (default: %(default)s)")
     parser.add_argument("--points", type=int, default=None, help="points per surface (default: 8192)")
-    parser.add_argument("--strict", action="store_true",
-                        help="decode with cadrecon's strict decoder instead of DeepCAD's lenient one")
+    _add_result_folder_options(parser)
     parser.set_defaults(run=cadrille)
 
     parser = subparsers.add_parser("gt-meshes", help="GT meshes <id>.stl for `eval cadrille` from a result folder",

@@ -38,6 +38,20 @@ class NonFiniteLossError(RuntimeError):
     """Training produced a NaN or infinite loss; stopping keeps the checkpoints saved so far."""
 
 
+def stop_on_non_finite_loss(module: pl.LightningModule, losses: Mapping[str, Tensor],
+                            batch: Mapping[str, Any]) -> None:
+    """Raise :class:`NonFiniteLossError` before the optimizer step when ``losses["loss"]`` is not
+    finite on any rank. A non-finite loss would step NaN into every weight and the next checkpoint
+    would save them over good ones; all ranks decide together, so none is left waiting in DDP."""
+    finite = bool(torch.isfinite(losses["loss"].detach()))
+    if not module.trainer.strategy.reduce_boolean_decision(finite, all=True):
+        bad = sorted(k for k, v in losses.items() if not torch.isfinite(v.detach()).all())
+        where = ", ".join(bad) or "on another rank"
+        raise NonFiniteLossError(f"non-finite training loss at step {module.global_step} ({where}; "
+                                 f"batch {list(batch.get('id', []))}): stopped before the optimizer step, "
+                                 "checkpoints saved so far are kept")
+
+
 class CadReconModule(pl.LightningModule):
     """VGGT-CAD (paper §III).
 
@@ -186,15 +200,7 @@ class CadReconModule(pl.LightningModule):
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=batch_size,
                       prog_bar=False)
         self.log("train/loss_step", losses["loss"].detach(), prog_bar=True, batch_size=batch_size)
-        # A non-finite loss would step NaN into every weight and the next checkpoint would save
-        # them over good ones; all ranks decide together, so none is left waiting in DDP.
-        finite = bool(torch.isfinite(losses["loss"].detach()))
-        if not self.trainer.strategy.reduce_boolean_decision(finite, all=True):
-            bad = sorted(k for k, v in losses.items() if not torch.isfinite(v.detach()).all())
-            where = ", ".join(bad) or "on another rank"
-            raise NonFiniteLossError(f"non-finite training loss at step {self.global_step} ({where}; "
-                                     f"batch {list(batch.get('id', []))}): stopped before the optimizer step, "
-                                     "checkpoints saved so far are kept")
+        stop_on_non_finite_loss(self, losses, batch)
         return losses["loss"]
 
     def configure_optimizers(self) -> dict[str, Any]:

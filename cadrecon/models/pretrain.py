@@ -33,6 +33,7 @@ from cadrecon.models import backbones
 from cadrecon.models.camera import CameraConditionDecoder, camera_pose_encoding
 from cadrecon.models.depth_head import DepthHead
 from cadrecon.models.losses import LossSet
+from cadrecon.models.module import stop_on_non_finite_loss
 from cadrecon.render.pose_encoding import quat_to_mat
 
 log = logging.getLogger(__name__)
@@ -83,7 +84,9 @@ class GeometricPretrainModule(pl.LightningModule):
         return {"camera_pred": self.camera_head(layers[-1][:, :, 0].float()),
                 "depth_pred": depth, "depth_conf": confidence}
 
-    def _step(self, batch: Mapping[str, Any]) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    def _step(self, batch: Mapping[str, Any]) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
+        """(outputs, losses, targets): targets are the normalised scene's ``depths`` and
+        ``camera_target`` (the pose encodings relative to the first view)."""
         if "depths" not in batch:
             raise ValueError("geometric pretraining needs depth maps: build the shards with "
                              "`cadrecon data build --depth`")
@@ -95,23 +98,20 @@ class GeometricPretrainModule(pl.LightningModule):
         losses = self.losses(camera_pred=out["camera_pred"], camera_target=target, camera_valid=batch["view_mask"],
                              depth_pred=out["depth_pred"], depth_conf=out["depth_conf"], depths=depths,
                              view_mask=batch["view_mask"])
-        return out, losses
+        return out, losses, {"depths": depths, "camera_target": target}
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
-        _, losses = self._step(batch)
-        if not torch.isfinite(losses["loss"]):
-            # a NaN step would poison Adam's moments and every checkpoint after it
-            raise FloatingPointError(f"non-finite pretraining loss at step {self.global_step}: "
-                                     f"{ {k: float(v) for k, v in losses.items()} }")
+        _, losses, _ = self._step(batch)
+        stop_on_non_finite_loss(self, losses, batch)
         batch_size = batch["images"].shape[0]
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=batch_size)
         self.log("train/loss_step", losses["loss"].detach(), prog_bar=True, batch_size=batch_size)
         return losses["loss"]
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        out, losses = self._step(batch)
+        out, losses, targets = self._step(batch)
         batch_size = batch["images"].shape[0]
-        errors = geometry_errors(out, batch)
+        errors = geometry_errors(out, targets, batch["view_mask"])
         self.log_dict({f"val/{k}": v for k, v in {**losses, **errors}.items()}, batch_size=batch_size,
                       on_epoch=True, on_step=False)
 
@@ -155,16 +155,14 @@ def normalized_scene(depths: Tensor, extrinsics: Tensor, view_mask: Tensor) -> t
 
 
 @torch.no_grad()
-def geometry_errors(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> dict[str, Tensor]:
-    """Interpretable validation errors in the normalised scene (:func:`normalized_scene`): depth
-    AbsRel over foreground pixels, and for the views after the first, the camera centre's L1
-    error and the rotation's angle error in degrees."""
-    view_mask = batch["view_mask"]
-    depths, extrinsics = normalized_scene(batch["depths"], batch["extrinsics"], view_mask)
+def geometry_errors(out: Mapping[str, Tensor], targets: Mapping[str, Tensor], view_mask: Tensor
+                    ) -> dict[str, Tensor]:
+    """Interpretable validation errors against ``_step``'s targets (the normalised scene,
+    :func:`normalized_scene`): depth AbsRel over foreground pixels, and for the views after the
+    first, the camera centre's L1 error and the rotation's angle error in degrees."""
+    depths, target = targets["depths"], targets["camera_target"]
     valid = (depths > 0) & view_mask[..., None, None]
     abs_rel = ((out["depth_pred"] - depths).abs() / depths.clamp(min=1e-6))[valid].mean()
-    images = batch["images"]
-    target = camera_pose_encoding(extrinsics, batch["intrinsics"], images.shape[-2:], "first_view")
     pred = out["camera_pred"].float()
     others = view_mask.clone()
     others[:, 0] = False
