@@ -89,7 +89,7 @@ def cli_build(folder: Path, out: Path) -> dict[str, float]:
 
 def in_process_build(paths: list[Path]) -> dict[str, float]:
     """Build + validate + 2000-point sample per program in this process (``BuildJob``)."""
-    from cadrecon.cad.commands import read_program
+    from cadrecon.cad.cli import read_program
     from cadrecon.cad.mesh import BuildJob
 
     job = BuildJob(n_points=N_POINTS, seed=0, require_valid=True, convert=read_program)

@@ -52,7 +52,7 @@ START_METHODS = ("fork", "forkserver", "spawn")  # fork is WorkerPool's default 
 
 
 def fixture_sources() -> list[Path]:
-    from cadrecon.cad.commands import read_program
+    from cadrecon.cad.cli import read_program
     from cadrecon.cad.errors import CadError
 
     sources = sorted((FIXTURES / "reference" / "vec").glob("*.npy"))
@@ -97,7 +97,7 @@ def deepcad_points(shape, n: int, folder: str) -> np.ndarray:
 
 def phases(sources: list[Path]) -> dict[str, float]:
     """Median ms per program of each phase, in this process (CPU time)."""
-    from cadrecon.cad.commands import read_program
+    from cadrecon.cad.cli import read_program
     from cadrecon.cad.kernel import build_solid, is_valid
     from cadrecon.cad.mesh import sample_surface, tessellate
 
@@ -136,7 +136,7 @@ def pool_run(folder: str, start_method: str, n: int) -> dict[str, float]:
     """In a fresh interpreter: 2 workers over the first ``n`` .npy in ``folder``; and 6 worker replacements.
 
     CPU seconds cover the workers only with fork (forkserver/spawn workers are not our children)."""
-    from cadrecon.cad.commands import read_program
+    from cadrecon.cad.cli import read_program
     from cadrecon.cad.mesh import BuildJob
     from cadrecon.cad.pool import WorkerPool
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from cadrecon.models.aggregators import AGGREGATORS
-from cadrecon.models.camera import CameraConditionDecoder, CameraConditionEncoder
+from cadrecon.models.camera_condition import CameraConditionDecoder, CameraConditionEncoder
 from cadrecon.models.decoder import SequenceDecoder
 from cadrecon.models.finetune import apply_finetuning, parameter_counts
 from cadrecon.models.losses import LossSet

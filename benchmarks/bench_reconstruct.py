@@ -36,7 +36,7 @@ def geometry_statistics() -> dict:
     from cadrecon.cad.errors import CadError
     from cadrecon.eval.visualize import program_mesh
     from cadrecon.render import HandheldOrbit, build_renderer
-    from cadrecon.render.cameras import bounding_sphere
+    from cadrecon.render.pinhole import bounding_sphere
 
     renderer = build_renderer("egl")
     radii, fills = [], []

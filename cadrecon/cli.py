@@ -1,7 +1,7 @@
 """The one ``cadrecon`` entry point.
 
 ``fit | validate | test | predict`` go to LightningCLI (YAML configs, dotted overrides).
-Every other command group lives in its pipeline stage as a ``commands`` module exposing
+Every other command group lives in its pipeline stage as a ``cli`` module exposing
 ``register(subparsers)``, which adds argparse sub-commands whose ``run`` default is a plain
 Python function taking the parsed options as keyword arguments (so scripts can call it too).
 Only the module of the group that was asked for is imported: ``cadrecon cad ...`` never pays
@@ -21,10 +21,10 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 # group -> (module exposing register(subparsers), one-line summary)
 TOOL_GROUPS: dict[str, tuple[str, str]] = {
-    "cad": ("cadrecon.cad.commands", "CAD programs: vectorize DeepCAD json, build solids, synthesize, statistics"),
-    "render": ("cadrecon.render.commands", "pictures of CAD programs: previews"),
-    "data": ("cadrecon.data.commands", "benchmark shards: build, merge manifests"),
-    "eval": ("cadrecon.eval.commands", "result folders by DeepCAD's protocol or cadrille's (IoU, unit-cube CD)"),
+    "cad": ("cadrecon.cad.cli", "CAD programs: vectorize DeepCAD json, build solids, synthesize, statistics"),
+    "render": ("cadrecon.render.cli", "pictures of CAD programs: previews"),
+    "data": ("cadrecon.data.cli", "benchmark shards: build, merge manifests"),
+    "eval": ("cadrecon.eval.cli", "result folders by DeepCAD's protocol or cadrille's (IoU, unit-cube CD)"),
 }
 
 

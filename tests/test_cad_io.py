@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cadrecon.cad import constants as C
-from cadrecon.cad.commands import vectorize
+from cadrecon.cad.cli import vectorize
 from cadrecon.cad.deepcad_io import (
     cut_at_eos,
     deepcad_id,

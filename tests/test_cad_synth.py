@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cadrecon.cad import constants as C
-from cadrecon.cad.commands import stats as stats_command
+from cadrecon.cad.cli import stats as stats_command
 from cadrecon.cad.mesh import BuildJob
 from cadrecon.cad.pool import WorkerPool
 from cadrecon.cad.sequence import CADSequence

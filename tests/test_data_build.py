@@ -132,7 +132,7 @@ def fractions_inside(samples: dict[str, dict[str, bytes]], views: int, size: int
     """(key, view) -> share of the GT points that, projected with the stored K[R|t], land on the
     object's pixels (1 px tolerance). Surface points are inside the silhouette whatever occludes
     them, so the share is 1 up to how far the sampled surface is from the rendered one."""
-    from cadrecon.render.cameras import project_points
+    from cadrecon.render.pinhole import project_points
 
     fractions = {}
     for key, members in samples.items():
@@ -201,7 +201,7 @@ def test_gt_points_on_the_exact_surface_stay_inside_silhouettes_at_224(tmp_path:
 def test_every_source_declares_its_command_line_options(name: str) -> None:
     """A source's options name its constructor's arguments (required ones have no default), the
     command line offers each of them, and leaving a required one out is a usage error naming it."""
-    from cadrecon.data.commands import build, register
+    from cadrecon.data.cli import build, register
 
     entry = SOURCES.get(name)
     assert entry.name == name
@@ -222,7 +222,7 @@ def test_every_source_declares_its_command_line_options(name: str) -> None:
 
 
 def test_command_line_options_are_checked() -> None:
-    from cadrecon.data.commands import build
+    from cadrecon.data.cli import build
 
     with pytest.raises(ValueError, match="needs -n"):
         build(source="synth", out="unused")

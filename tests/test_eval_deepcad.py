@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cadrecon.cad.pointcloud import chamfer_distance, read_point_cloud, subsample
-from cadrecon.eval import commands
+from cadrecon.eval import cli as commands
 from cadrecon.eval.deepcad import ResultFolderError, evaluate_results, gt_cloud_path
 
 REQUIRED_KEYS = ("acc_cmd", "acc_param", "cd_mean", "cd_trimmed_mean", "cd_median", "invalid_ratio", "n", "n_invalid")

@@ -182,7 +182,7 @@ def test_fuzz_vectors(deepcad_fixtures, tmp_path, suffix):
 
 # ----------------------------------------------------------------------------- camera files
 def _valid_cameras(camera_file) -> None:
-    from cadrecon.reconstruct.cameras import FIELD_OF_VIEW_DEG, MAX_TRANSLATION
+    from cadrecon.reconstruct.camera_files import FIELD_OF_VIEW_DEG, MAX_TRANSLATION
 
     for camera in camera_file.cameras.values():
         E = camera.extrinsics
@@ -200,7 +200,7 @@ def _valid_cameras(camera_file) -> None:
 
 
 def _orbit():
-    from test_reconstruct_cameras import known_cameras
+    from test_reconstruct_camera_files import known_cameras
 
     return known_cameras(views=3)
 
@@ -208,10 +208,10 @@ def _orbit():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("kind", ["cadrecon", "transforms"])
 def test_fuzz_camera_json(tmp_path, kind):
-    from test_reconstruct_cameras import write_ours, write_transforms
+    from test_reconstruct_camera_files import write_ours, write_transforms
 
     from cadrecon.reconstruct import ReconstructError
-    from cadrecon.reconstruct.cameras import read_camera_file
+    from cadrecon.reconstruct.camera_files import read_camera_file
 
     K, E = _orbit()
     names = ["a.png", "b.png", "c.png"]
@@ -252,10 +252,10 @@ def mutated_lines(text: str, seed: int, count: int = N_INPUTS):
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("which", ["cameras.txt", "images.txt"])
 def test_fuzz_colmap(tmp_path, which):
-    from test_reconstruct_cameras import write_colmap
+    from test_reconstruct_camera_files import write_colmap
 
     from cadrecon.reconstruct import ReconstructError
-    from cadrecon.reconstruct.cameras import read_camera_file
+    from cadrecon.reconstruct.camera_files import read_camera_file
 
     K, E = _orbit()
     folder = write_colmap(tmp_path / "colmap", K, E, ["a.png", "b.png", "c.png"])

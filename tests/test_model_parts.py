@@ -17,7 +17,7 @@ from cadrecon.cad.constants import ARG_NAMES, ARGS_DIM, CMD_ARGS_MASK, EOS_IDX, 
 from cadrecon.cad.constrained import constrained_decode, grammar_violations
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
-from cadrecon.models.camera import (
+from cadrecon.models.camera_condition import (
     CameraConditionDecoder,
     CameraConditionEncoder,
     camera_pose_encoding,

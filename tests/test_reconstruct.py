@@ -16,7 +16,7 @@ import torch
 import yaml
 from conftest import ROOT
 from PIL import Image
-from test_reconstruct_cameras import write_colmap, write_ours, write_transforms
+from test_reconstruct_camera_files import write_colmap, write_ours, write_transforms
 from test_reconstruct_views import write_video
 
 from cadrecon.errors import EXIT_USAGE

@@ -16,7 +16,7 @@ from cadrecon.reconstruct import ReconstructError
 from cadrecon.reconstruct.inputs import Frame, evenly_spaced, image_paths, read_image, read_video
 from cadrecon.reconstruct.views import TRAINING_BOX_FILL, estimate_background, prepare_view
 from cadrecon.render import build_renderer
-from cadrecon.render.cameras import look_at
+from cadrecon.render.pinhole import look_at
 
 SIZE = 112
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cadrecon.render.cameras import bounding_sphere, intrinsics_from_fov, look_at, project_points
+from cadrecon.render.pinhole import bounding_sphere, intrinsics_from_fov, look_at, project_points
 from cadrecon.render.pose_encoding import (
     extri_intri_to_pose_encoding,
     pose_encoding_to_extri_intri,

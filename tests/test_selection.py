@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from cadrecon.render.cameras import intrinsics_from_fov, look_at
+from cadrecon.render.pinhole import intrinsics_from_fov, look_at
 from cadrecon.render.trajectory import HandheldOrbit
 from cadrecon.selection import (
     SELECTION,

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cadrecon.cad.constants import ARG_NAMES, ARGS_DIM, CMD_ARGS_MASK, EOS_IDX
-from cadrecon.models.camera import normalized_focal
+from cadrecon.models.camera_condition import normalized_focal
 from cadrecon.registry import Registry
 
 LOSSES: Registry[nn.Module] = Registry("loss")

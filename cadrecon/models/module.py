@@ -26,7 +26,7 @@ from cadrecon.io import write_json_atomic
 from cadrecon.metrics.suite import ProgramMetrics
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
-from cadrecon.models.camera import CameraConditionDecoder, CameraConditionEncoder, camera_pose_encoding
+from cadrecon.models.camera_condition import CameraConditionDecoder, CameraConditionEncoder, camera_pose_encoding
 from cadrecon.models.decoder import ProgramLogits, SequenceDecoder
 from cadrecon.models.finetune import apply_finetuning, parameter_counts
 from cadrecon.models.losses import LossSet

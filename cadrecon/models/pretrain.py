@@ -30,7 +30,7 @@ from torch import Tensor
 
 from cadrecon.io import write_json_atomic
 from cadrecon.models import backbones
-from cadrecon.models.camera import CameraConditionDecoder, camera_pose_encoding
+from cadrecon.models.camera_condition import CameraConditionDecoder, camera_pose_encoding
 from cadrecon.models.depth_head import DepthHead
 from cadrecon.models.losses import LossSet
 from cadrecon.models.module import stop_on_non_finite_loss

@@ -3,7 +3,7 @@
 Stages, one module each (imported on use, so this package costs nothing to import):
 
 * :mod:`~cadrecon.reconstruct.inputs`: image files or a video -> candidate frames (RGB uint8);
-* :mod:`~cadrecon.reconstruct.cameras`: camera files (cadrecon's JSON, COLMAP text, NeRF
+* :mod:`~cadrecon.reconstruct.camera_files`: camera files (cadrecon's JSON, COLMAP text, NeRF
   ``transforms.json``) -> per-frame OpenCV cameras, then the model's scale convention;
 * :mod:`~cadrecon.reconstruct.views`: background to white, the object centred and resized as
   the backbone was trained to see it, intrinsics and extrinsics kept consistent;

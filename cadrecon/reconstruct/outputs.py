@@ -148,7 +148,7 @@ def render_solid(mesh_path: str, size: int = PREVIEW_SOLID_SIZE) -> np.ndarray:
     import trimesh
 
     from cadrecon.eval.visualize import render_mesh
-    from cadrecon.render.cameras import bounding_sphere, intrinsics_from_fov, look_at
+    from cadrecon.render.pinhole import bounding_sphere, intrinsics_from_fov, look_at
 
     mesh = trimesh.load(mesh_path, force="mesh")
     centre, radius = bounding_sphere(mesh.vertices)

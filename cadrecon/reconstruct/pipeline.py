@@ -5,7 +5,7 @@
 
 1. read the frames (:mod:`~cadrecon.reconstruct.inputs`: images in the order given, or at most
    ``--max-frames`` video frames spread evenly) and, with ``--cameras``, their cameras
-   (:mod:`~cadrecon.reconstruct.cameras`);
+   (:mod:`~cadrecon.reconstruct.camera_files`);
 2. bring every frame to the training views' form: background to white, the object centred and
    filling the view as in training, at the checkpoint's image size; cameras follow exactly and are
    rescaled to the training trajectories' distance (:mod:`~cadrecon.reconstruct.views`);
@@ -105,7 +105,7 @@ class _Timer:
 def _frames_and_cameras(images: Sequence[str] | None, video: str | None, cameras: str | None,
                         max_frames: int):
     """Candidate frames and their cameras (None without ``--cameras``), plus what describes the input."""
-    from cadrecon.reconstruct.cameras import cameras_for_images, cameras_for_video, read_camera_file
+    from cadrecon.reconstruct.camera_files import cameras_for_images, cameras_for_video, read_camera_file
     from cadrecon.reconstruct.inputs import evenly_spaced, image_paths, read_images, read_video
 
     camera_file = read_camera_file(cameras) if cameras else None
@@ -179,7 +179,7 @@ def reconstruct(ckpt: str, out: str, images: Sequence[str] | None = None, video:
                 cameras: str | None = None, views: int | None = None, device: str = "auto",
                 max_frames: int = MAX_FRAMES, timeout: float = 60.0) -> Reconstruction:
     """Run the whole reconstruction (module doc) and write OUT; raises ReconstructError for bad input."""
-    from cadrecon.reconstruct.cameras import normalize_cameras
+    from cadrecon.reconstruct.camera_files import normalize_cameras
     from cadrecon.reconstruct.checkpoint import load_model
     from cadrecon.reconstruct.outputs import build_solid_files, describe_program, render_solid, write_preview
     from cadrecon.reconstruct.views import prepare_view

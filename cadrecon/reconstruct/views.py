@@ -19,7 +19,7 @@ image side. A user's frame is brought to that form in three steps:
    was taken with. Without a camera this is a plain square crop around the box, resized (Q = I,
    the principal point moves with the crop).
 
-Pixel convention: OpenCV's, integer coordinates at pixel centres (:mod:`cadrecon.render.cameras`).
+Pixel convention: OpenCV's, integer coordinates at pixel centres (:mod:`cadrecon.render.pinhole`).
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ def write_preview(vec: np.ndarray, path: Path, size: int = 256, renderer=None) -
     from cadrecon.cad.mesh import FINE_TESSELLATION, tessellate
     from cadrecon.cad.sequence import CADSequence
     from cadrecon.render import build_renderer
-    from cadrecon.render.cameras import bounding_sphere, intrinsics_from_fov, look_at
+    from cadrecon.render.pinhole import bounding_sphere, intrinsics_from_fov, look_at
 
     renderer = renderer or build_renderer("egl")
     views = np.radians(PREVIEW_VIEWS_DEG)

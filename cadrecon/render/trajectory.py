@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from cadrecon.render.cameras import bounding_sphere, intrinsics_from_fov, look_at
+from cadrecon.render.pinhole import bounding_sphere, intrinsics_from_fov, look_at
 
 UP = (0.0, 0.0, 1.0)
 

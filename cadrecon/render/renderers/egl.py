@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cadrecon.render.cameras import bounding_sphere
+from cadrecon.render.pinhole import bounding_sphere
 from cadrecon.render.renderers.base import (
     RENDERERS,
     RendererUnavailable,

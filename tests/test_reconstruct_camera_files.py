@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cadrecon.reconstruct import ReconstructError
-from cadrecon.reconstruct.cameras import (
+from cadrecon.reconstruct.camera_files import (
     GL_TO_CV,
     FrameCamera,
     cameras_for_images,
@@ -228,7 +228,7 @@ def test_normalization_removes_the_users_scale_and_origin():
 def test_training_distance_is_the_trajectorys_for_its_own_field_of_view():
     trajectory = HandheldOrbit(num_views=3, distance_jitter=0.0).sample(1, (224, 224), center=(0, 0, 0), radius=1.0)
     focal = trajectory.intrinsics()[0, 0, 0]
-    from cadrecon.reconstruct.cameras import TRAINING_RADIUS
+    from cadrecon.reconstruct.camera_files import TRAINING_RADIUS
 
     assert training_distance(focal, 224) == pytest.approx(TRAINING_RADIUS * trajectory.distance[0], rel=1e-9)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cadrecon.cad import constants as C
-from cadrecon.cad.commands import build
+from cadrecon.cad.cli import build
 from cadrecon.cad.deepcad_io import write_cad_vec
 from cadrecon.cad.mesh import read_step
 from cadrecon.cad.pointcloud import chamfer_distance, read_point_cloud

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from cadrecon.cad.commands import REPORT_NAME, find_sources
+from cadrecon.cad.cli import REPORT_NAME, find_sources
 from cadrecon.cad.deepcad_io import VECTOR_SUFFIXES, deepcad_id, id_file_name, read_vector_file
 from cadrecon.cad.errors import CadError
 
