@@ -12,6 +12,7 @@ over the target: a crash or a full disk mid-write leaves the previous file whole
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -60,6 +61,11 @@ def read_yaml(path: str | os.PathLike, what: str = "file",
 
     return _read_mapping(path, what, error, "YAML", "mapping", yaml.safe_load, yaml.YAMLError,
                          lambda exc: f": {exc}")
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """A metric's value for JSON, which has no NaN: one that could not be computed is null."""
+    return None if value is None or math.isnan(value) else float(value)
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:

@@ -24,14 +24,12 @@ from typing import Any
 
 import numpy as np
 
+from cadrecon.io import finite_or_none
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
 SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
-# acc_param_shapes: ACC_param only averages over shapes with a right curve/Ext command, and a
-# constant program has few of those; the share says on how many its ACC_param stands
-# cd_* / invalid_ratio: DeepCAD's protocol; cadrille_*: the cadrille protocol (IoU, unit-cube CD, IR)
-REPORTED = ("acc_cmd", "acc_param", "acc_param_shapes", "cd_mean", "cd_median", "invalid_ratio",
-            "cadrille_iou_mean", "cadrille_cd_median", "cadrille_invalid_ratio")
+# both protocols, DeepCAD's (CD, invalid ratio) and cadrille's (IoU, unit-cube CD, its IR)
 PROTOCOLS = ("deepcad", "cadrille")
 
 log = logging.getLogger("cadrecon.quickstart")
@@ -67,17 +65,11 @@ def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed
     import torch
 
     from cadrecon.cad.deepcad_io import pad_vector
-    from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
+    from cadrecon.metrics.suite import score_predictions
 
-    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed, protocols=PROTOCOLS)
-    try:
-        for sample in split_samples(shards, "test"):
-            metrics.update([program], torch.from_numpy(pad_vector(sample.cad))[None],
-                           points=torch.from_numpy(sample.points)[None], ids=[sample.id])
-        values = metrics.compute_flat()
-    finally:
-        metrics.close()
-    return {k: finite_or_none(float(v)) for k, v in values.items()}
+    batches = (([program], torch.from_numpy(pad_vector(sample.cad))[None], torch.from_numpy(sample.points)[None],
+                [sample.id]) for sample in split_samples(shards, "test"))
+    return score_predictions(batches, workers=workers, seed=seed, protocols=PROTOCOLS)
 
 
 def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> list[Any]:
@@ -135,7 +127,7 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
                          plugins=[WeightsOnlyCheckpointIO()])
     tested = trainer.test(cli.model, datamodule=datamodule, ckpt_path=checkpoint, verbose=False)[0]
     retrieved, _ = score_retrieval(retrieval, datamodule.test_dataloader(), workers, seed, PROTOCOLS)
-    return {"model": {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()},
+    return {"model": {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in tested.items()},
             "baseline": score_constant_program(shards, program, workers, seed),
             "retrieval": retrieved}
 
@@ -149,6 +141,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     from cadrecon.errors import check_output_dir
     from cadrecon.eval.report import Report, Table, write_report
     from cadrecon.io import read_json, write_json_atomic
+    from cadrecon.metrics.keys import SUMMARY_KEYS
     from cadrecon.train import resume_checkpoint, run_lightning_cli
 
     config_path = Path(config) if config else DEFAULT_CONFIG
@@ -181,7 +174,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     chosen = checkpoints.best_model_path or checkpoints.last_model_path
     _step(3, 5, f"testing {Path(chosen).name} on the test split (8 views chosen by GAD)")
     tested = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=chosen)[0]
-    model_metrics = {k.split("/", 1)[-1]: (None if v != v else float(v)) for k, v in tested.items()}
+    model_metrics = {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in tested.items()}
 
     _step(4, 5, "scoring the baselines: the most common training program, and retrieval by the views")
     from cadrecon.eval.retrieval import ViewRetrieval, score_retrieval
@@ -194,31 +187,33 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                                                  PROTOCOLS)
 
     _step(5, 5, f"writing {out / 'metrics.json'} and the report")
-    result = {"model": {k: model_metrics.get(k) for k in REPORTED},
-              "baseline": {k: baseline.get(k) for k in REPORTED},
-              "retrieval": {k: retrieved_metrics.get(k) for k in REPORTED},
+    result = {"model": {k: model_metrics.get(k) for k in SUMMARY_KEYS},
+              "baseline": {k: baseline.get(k) for k in SUMMARY_KEYS},
+              "retrieval": {k: retrieved_metrics.get(k) for k in SUMMARY_KEYS},
               "details": {"model": model_metrics, "baseline": baseline, "retrieval": retrieved_metrics,
                           "retrieved_ids": retrieved,
                           "models": models, "seed": seed, "config": str(config_path)}}
     tables = [Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
                                    "Most common training program": result["details"]["baseline"],
                                    "Nearest training model by its views": result["details"]["retrieval"]},
-                    columns=REPORTED)]
+                    columns=SUMMARY_KEYS)]
     if deepcad_json:
         print(f"\nscoring the same checkpoint on the DeepCAD models of {deepcad_json}", file=sys.stderr, flush=True)
         real = score_deepcad_models(cli, chosen, deepcad_json, out, constant, retrieval, workers, seed)
-        result["deepcad"] = {name: {k: scores.get(k) for k in REPORTED} for name, scores in real.items()}
+        result["deepcad"] = {name: {k: scores.get(k) for k in SUMMARY_KEYS} for name, scores in real.items()}
         result["details"]["deepcad"] = real
         tables.append(Table(f"DeepCAD models of {deepcad_json} (out of distribution)",
                             {"VGGT-CAD (quickstart)": real["model"], "Most common training program": real["baseline"],
-                             "Nearest training model by its views": real["retrieval"]}, columns=REPORTED))
+                             "Nearest training model by its views": real["retrieval"]}, columns=SUMMARY_KEYS))
     result["details"]["wall_s"] = round(time.time() - started, 1)
     write_json_atomic(out / "metrics.json", result)
     manifest = read_json(shards / "manifest.json", "manifest")
+    prior = cli.model.hparams.get("backbone_checkpoint")
+    start = f"from the backbone prior {prior}" if prior else "from scratch"
     report = Report(
         title="cadrecon quickstart: synthetic benchmark",
         intro=(f"{sum(manifest['counts'].values())} synthetic models (seed {seed}), 36 posed 112 px views "
-               f"each; a toy-size VGGT-CAD trained from scratch on one CPU ({config_path.name}). "
+               f"each; a toy-size VGGT-CAD trained {start} on one CPU ({config_path.name}). "
                "These numbers measure the pipeline on toy data, not the paper's setting."),
         tables=tables,
         gallery=gallery(cli, shards, gallery_items, chosen),

@@ -135,15 +135,15 @@ def test_test_time_metrics_report_both_protocols(deepcad_fixtures: Path) -> None
     vecs = [np.load(deepcad_fixtures / "reference" / "vec" / f"{i}.npy") for i in ids]
     points = torch.from_numpy(np.stack([read_point_cloud(deepcad_fixtures / "reference" / "pc_gt" / f"{i}.ply")[:8000]
                                         for i in ids]))
+    from cadrecon.cad.pool import WorkerPool
+
     metrics = ProgramMetrics(prefix="test/", protocols=("deepcad", "cadrille"))
-    try:
-        broken = vecs[1].copy()
-        broken[0, 0] = 0  # no SOL first: create_CAD failed
+    broken = vecs[1].copy()
+    broken[0, 0] = 0  # no SOL first: create_CAD failed
+    with WorkerPool(workers=2, timeout_s=30.0) as pool:
         metrics.update([vecs[0], broken], torch.from_numpy(np.stack([pad_vector(v) for v in vecs])),
-                       points=points, ids=ids)
-        flat = {k: float(v) for k, v in metrics.compute_flat().items()}
-    finally:
-        metrics.close()
+                       points=points, ids=ids, pool=pool)
+    flat = {k: float(v) for k, v in metrics.compute().items()}
     assert flat["test/invalid_ratio"] == 0.5 and flat["test/cadrille_invalid_ratio"] == 0.5
     assert flat["test/cadrille_iou_mean"] == pytest.approx(1.0, abs=1e-3)
     assert flat["test/cadrille_iou_invalid_ratio"] == 0.5 and flat["test/cadrille_cd_median"] < 5e-4

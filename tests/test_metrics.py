@@ -15,16 +15,20 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from torchmetrics import Metric, MetricCollection
 
 from cadrecon.cad.constants import ALL_COMMANDS, ARC_IDX, ARG_NAMES, CMD_ARGS_MASK, EOS_VEC, EXT_IDX, LINE_IDX, SOL_VEC
 from cadrecon.metrics.accuracy import (
     CommandAccuracy,
     CommandBreakdown,
     ParameterAccuracy,
+    ParameterCoverage,
     PrimitiveAccuracy,
     pad_programs,
 )
 from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, VolumetricIoU, median, trimmed_mean
+from cadrecon.metrics.keys import METRIC_KEYS, SUMMARY_KEYS
+from cadrecon.metrics.suite import METRICS, PROTOCOLS, ProgramMetrics
 
 VARIANTS = ("exact", "shift2", "noisy")
 
@@ -164,8 +168,10 @@ def test_shape_without_eligible_rows_is_nan_like_deepcad() -> None:
         param.update(pad_programs([all_wrong, right]), pad_programs([gt, gt]))
         value = param.compute().item()
         assert (math.isnan(value) and math.isnan(expected)) or value == expected
-        assert param.n_undefined.item() == 1 and param.defined_share() == 0.5
-    assert math.isnan(ParameterAccuracy().defined_share())
+        assert param.n_undefined.item() == 1
+    coverage = ParameterCoverage()
+    coverage.update(pad_programs([all_wrong, right]), pad_programs([gt, gt]))
+    assert coverage.compute().item() == 0.5
     with pytest.raises(ValueError, match="nan_policy"):
         ParameterAccuracy(nan_policy="ignore")
 
@@ -236,6 +242,7 @@ def _metric_set():
     return {
         "cmd": CommandAccuracy(),
         "param": ParameterAccuracy(nan_policy="omit"),
+        "coverage": ParameterCoverage(),
         "breakdown": CommandBreakdown(),
         "primitive": PrimitiveAccuracy(),
         "cd": ChamferDistance(),
@@ -246,7 +253,7 @@ def _metric_set():
 
 def _feed(metrics, outs, gts, distances, invalid, ious) -> None:
     for out, gt in zip(outs, gts):
-        for name in ("cmd", "param", "breakdown", "primitive"):
+        for name in ("cmd", "param", "coverage", "breakdown", "primitive"):
             metrics[name].update(pad_programs([out]), pad_programs([gt]))
     if len(distances):
         metrics["cd"].update(torch.as_tensor(distances))
@@ -316,3 +323,43 @@ def test_ddp_two_processes_equal_one(deepcad_fixtures: Path, tmp_path: Path) -> 
         assert sorted(got) == sorted(expected)
         for key, value in expected.items():
             np.testing.assert_allclose(got[key], value, rtol=1e-12, atol=0, equal_nan=True, err_msg=f"{case}: {key}")
+
+
+# ---------------------------------------------------------------- the collection and its keys
+@pytest.mark.parametrize("name", METRICS.names())
+def test_every_registered_metric_fills_declared_keys_only(name: str) -> None:
+    member = METRICS.get(name)
+    metric = METRICS.build(name)
+    assert isinstance(metric, Metric)
+    assert set(member.keys.values()) <= set(METRIC_KEYS), f"{name} fills keys cadrecon.metrics.keys does not declare"
+    assert (member.protocol is None) == (member.feed is None) and member.protocol in (None, *PROTOCOLS)
+
+
+def test_every_declared_key_has_one_source_and_both_table_styles() -> None:
+    filled = [key for name in METRICS for key in METRICS.get(name).keys.values()]
+    assert len(filled) == len(set(filled)), "two members fill the same key"
+    # the parameter counts come from the sweep (the trained model), not from a metric
+    assert set(METRIC_KEYS) - set(filled) == {"params_trainable", "params_total"}
+    for key in METRIC_KEYS.values():
+        assert key.header("report") and key.header("paper") and key.format(0.5, "paper") != "–"
+        assert key.format(float("nan"), "report") == key.format(None, "paper") == "–"
+    assert SUMMARY_KEYS[:2] == ("acc_cmd", "acc_param") and "cadrille_iou_mean" in SUMMARY_KEYS
+
+
+def test_program_metrics_is_a_metric_collection_over_its_protocols(deepcad_fixtures: Path) -> None:
+    outs, gts = read_result_pairs(deepcad_fixtures / "eval" / "noisy")
+    sequence_only = ProgramMetrics(prefix="val/", geometry=False)
+    assert isinstance(sequence_only, MetricCollection)
+    target = pad_programs(gts[:6])
+    sequence_only.update(outs[:6], target)
+    values = sequence_only.compute()
+    members = [METRICS.get(name) for name in METRICS]
+    expected = {f"val/{key}" for member in members if member.protocol is None for key in member.keys.values()}
+    assert set(values) == expected and all(v.dtype == torch.float64 for v in values.values())
+    single = CommandAccuracy()
+    single.update(pad_programs(outs[:6]), target)
+    assert values["val/acc_cmd"].item() == single.compute().item()
+    sequence_only.reset()
+    assert int(sequence_only["acc_cmd"].n_shapes) == 0
+    with pytest.raises(ValueError, match="worker pool"):
+        ProgramMetrics(geometry=True).update(outs[:1], pad_programs(gts[:1]), points=torch.zeros(1, 8, 3), ids=["a"])

@@ -43,7 +43,7 @@ def test_tiny_model_overfits_a_few_programs(tiny_shards):
         with torch.no_grad():
             metrics.update(model.decode(model(batch)), batch["cad"])
         model.train()
-        return {k: float(v) for k, v in metrics.compute_flat().items()}
+        return {k: float(v) for k, v in metrics.compute().items()}
 
     model.train()
     for step in range(1, MAX_STEPS + 1):

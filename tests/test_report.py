@@ -102,10 +102,10 @@ def test_missing_and_failed_runs_say_so(tmp_path):
     assert "| ours_single | failed |" in md and "cadrecon test failed (log: x) |" in md
 
 
-def test_quickstart_tables_render_as_before(tmp_path):
+def test_report_tables_show_percentages_and_cd_times_1000(tmp_path):
     table = Table("Test split", {"model": {"acc_cmd": 0.5, "cd_mean": 0.002}}, columns=["acc_cmd", "cd_mean"])
     md = write_report(Report(title="t", tables=[table]), tmp_path)["md"].read_text()
-    assert "| | ACC cmd ↑ | Mean CD ×10³ ↓ |" in md and "| model | 50.00 | 2.000 |" in md
+    assert "| | ACC cmd % ↑ | Mean CD ×10³ ↓ |" in md and "| model | 50.00 | 2.000 |" in md
 
 
 @pytest.mark.parametrize("section, message", [

@@ -22,6 +22,7 @@ from cadrecon.cad.errors import CadError
 from cadrecon.cad.geometry import ProgramGeom
 from cadrecon.cad.sequence import CADSequence
 from cadrecon.errors import batch_exit_status, check_output_dir, check_output_file
+from cadrecon.io import write_json_atomic
 
 REPORT_NAME = "report.json"
 SYNTH_SUMMARY_NAME = "synth.json"
@@ -86,8 +87,7 @@ def _earlier_report(out: Path) -> Report:
 
 
 def _write_report(out: Path, report: Report) -> None:
-    with open(out / REPORT_NAME, "w") as fp:
-        json.dump(report, fp, indent=1, sort_keys=True)
+    write_json_atomic(out / REPORT_NAME, report, sort_keys=True)
 
 
 def _summary(report: Report) -> str:
@@ -254,8 +254,7 @@ def synth(n: int, out: str, seed: int = 0, preset: str = "default", workers: int
     _write_report(out_dir, report)
     statistics = program_stats(vec for _, vec in programs)
     summary = {"n": n, "seed": seed, "preset": preset, "config": config.to_dict(), "stats": statistics}
-    with open(out_dir / SYNTH_SUMMARY_NAME, "w") as fp:
-        json.dump(summary, fp, indent=1)
+    write_json_atomic(out_dir / SYNTH_SUMMARY_NAME, summary)
     print(format_stats([(f"synth {preset} seed {seed}", statistics)]))
     print(f"synth: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
     return report
@@ -290,8 +289,7 @@ def stats(src: list[str], json_path: str | None = None, per_source: bool = False
     print(format_stats(columns, markdown=markdown))
     result: dict[str, object] = {"sets": {name: statistics for name, statistics in columns}, "problems": problems}
     if json_path:
-        with open(json_path, "w") as fp:
-            json.dump(result, fp, indent=1)
+        write_json_atomic(json_path, result)
     return result
 
 

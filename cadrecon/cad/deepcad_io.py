@@ -26,6 +26,7 @@ import numpy as np
 from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, EOS_VEC, MAX_TOTAL_LEN, N_COMMANDS, PAD_VAL, ROW_WIDTH
 from cadrecon.cad.errors import CadError, LimitExceeded, MalformedSource
 from cadrecon.cad.sequence import CADSequence, program_rows
+from cadrecon.io import write_atomic
 
 PathLike = str | os.PathLike
 
@@ -214,7 +215,5 @@ def write_split(path: PathLike, split: dict[str, list[str]]) -> None:
     missing = [phase for phase in SPLIT_PHASES if phase not in split]
     if missing:
         raise ValueError(f"split lacks {missing}")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as fp:
-        json.dump({phase: list(split[phase]) for phase in SPLIT_PHASES}, fp)
+    write_atomic(path, json.dumps({phase: list(split[phase]) for phase in SPLIT_PHASES}))
 

@@ -56,6 +56,16 @@ def _canonical_curve_order(curves: Sequence[Curve]) -> list[Curve]:
     return curves
 
 
+def _listed(stat: dict, key: str, owner: str, members: str, where: str) -> list:
+    """The non-empty list ``stat[key]`` of a DeepCAD json entity, or the error that names it."""
+    items = stat.get(key) if isinstance(stat, dict) else None
+    if not isinstance(items, list):
+        raise MalformedSource(f"{where}: {owner} without a '{key}' list")
+    if not items:
+        raise EmptyProgram(f"{where}: {owner} has no {members}")
+    return items
+
+
 @dataclass(frozen=True, eq=False)
 class Loop:
     """A closed chain of curves; a circle is a loop on its own."""
@@ -68,11 +78,7 @@ class Loop:
 
     @staticmethod
     def from_dict(stat: dict, where: str) -> Loop:
-        curves = stat.get("profile_curves") if isinstance(stat, dict) else None
-        if not isinstance(curves, list):
-            raise MalformedSource(f"{where}: loop without a 'profile_curves' list")
-        if not curves:
-            raise EmptyProgram(f"{where}: loop has no curves")
+        curves = _listed(stat, "profile_curves", "loop", "curves", where)
         return Loop.from_curves([curve_from_dict(item) for item in curves])
 
     @staticmethod
@@ -127,11 +133,7 @@ class Profile:
 
     @staticmethod
     def from_dict(stat: dict, where: str) -> Profile:
-        loops = stat.get("loops") if isinstance(stat, dict) else None
-        if not isinstance(loops, list):
-            raise MalformedSource(f"{where}: profile without a 'loops' list")
-        if not loops:
-            raise EmptyProgram(f"{where}: profile has no loops")
+        loops = _listed(stat, "loops", "profile", "loops", where)
         return Profile.from_loops([Loop.from_dict(item, f"{where}, loop {j}") for j, item in enumerate(loops)])
 
     @staticmethod

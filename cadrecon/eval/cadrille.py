@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from cadrecon.eval.deepcad import ResultFolderError, read_result_folder
+from cadrecon.io import finite_or_none
 
 PathLike = str | Path
 Report = dict[str, Any]
@@ -23,10 +24,6 @@ GT_MESH_SUFFIX = ".stl"
 
 def gt_mesh_path(gt_mesh: PathLike, shape_id: str) -> Path:
     return Path(gt_mesh) / f"{shape_id}{GT_MESH_SUFFIX}"
-
-
-def _finite_or_none(value: float) -> float | None:
-    return None if value is None or math.isnan(value) else float(value)
 
 
 def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: int | None = None, seed: int = 0,
@@ -66,12 +63,12 @@ def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: int | N
     return {
         "results": str(results), "gt_mesh": str(gt_root), "protocol": "cadrille", "n": len(ids),
         "n_points": n_points, "seed": seed, "decoding": "strict" if strict else "deepcad",
-        "iou_mean": _finite_or_none(iou_summary["mean"].item()),
-        "cd_median": _finite_or_none(summary["median"].item()),
-        "cd_mean": _finite_or_none(summary["mean"].item()),
-        "invalid_ratio": _finite_or_none(invalid.compute().item()),
+        "iou_mean": finite_or_none(iou_summary["mean"].item()),
+        "cd_median": finite_or_none(summary["median"].item()),
+        "cd_mean": finite_or_none(summary["mean"].item()),
+        "invalid_ratio": finite_or_none(invalid.compute().item()),
         "n_invalid": int(invalid.n_invalid),
-        "iou_invalid_ratio": _finite_or_none(iou_summary["invalid_ratio"].item()),
+        "iou_invalid_ratio": finite_or_none(iou_summary["invalid_ratio"].item()),
         "n_iou_invalid": int(iou.n - iou.n_defined),
         "invalid_shapes": {s.id: s.reason for s in scores if s.invalid},
         "iou_undefined": {s.id: s.iou_reason for s in scores if not s.invalid and s.iou is None},

@@ -10,6 +10,7 @@ from typing import Any
 
 from cadrecon.cad.constants import N_POINTS_EVAL
 from cadrecon.errors import check_output_dir, check_output_file, strict_json_value
+from cadrecon.io import write_atomic
 
 
 def deepcad(results: str, gt_pc: str | None = None, output: str | None = None, workers: int = 2,
@@ -44,7 +45,7 @@ def _write(report: dict[str, Any], summary: str, output: str | None) -> None:
         print(text)
         return
     path = Path(output)
-    path.write_text(text + "\n")
+    write_atomic(path, text + "\n")
     print(summary)
     print(f"-> {path}")
 

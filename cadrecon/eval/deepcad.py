@@ -17,7 +17,6 @@ EOS row is compared up to that row.
 from __future__ import annotations
 
 import logging
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from cadrecon.cad.constants import ALL_COMMANDS, ARG_NAMES, CMD_ARGS_MASK, N_POINTS_EVAL
+from cadrecon.io import finite_or_none
 
 log = logging.getLogger(__name__)
 
@@ -64,11 +64,6 @@ def read_result_folder(results: PathLike) -> tuple[list[str], list[np.ndarray], 
     return ids, out_vecs, gt_vecs
 
 
-def _finite_or_none(value: float) -> float | None:
-    """JSON has no NaN: an undefined value (e.g. ACC_param with an empty shape) becomes null."""
-    return None if value is None or math.isnan(value) else float(value)
-
-
 def _accuracy(out_vecs: list[np.ndarray], gt_vecs: list[np.ndarray]) -> Report:
     from cadrecon.metrics.accuracy import (
         CommandAccuracy,
@@ -86,19 +81,19 @@ def _accuracy(out_vecs: list[np.ndarray], gt_vecs: list[np.ndarray]) -> Report:
             metric.update(preds, target)
     tables = breakdown.compute()
     # EOS is null by construction: rows are compared only up to the GT's first EOS.
-    per_command = {name: _finite_or_none(tables["command"][c].item()) for c, name in enumerate(ALL_COMMANDS)}
+    per_command = {name: finite_or_none(tables["command"][c].item()) for c, name in enumerate(ALL_COMMANDS)}
     per_argument = {
-        name: {ARG_NAMES[a]: _finite_or_none(tables["argument"][c, a].item())
+        name: {ARG_NAMES[a]: finite_or_none(tables["argument"][c, a].item())
                for a in np.flatnonzero(CMD_ARGS_MASK[c])}
         for c, name in enumerate(ALL_COMMANDS) if CMD_ARGS_MASK[c].any()
     }
     return {
-        "acc_cmd": _finite_or_none(cmd.compute().item()),
-        "acc_param": _finite_or_none(param.compute().item()),
+        "acc_cmd": finite_or_none(cmd.compute().item()),
+        "acc_param": finite_or_none(param.compute().item()),
         "n_acc_param_undefined": int(param.n_undefined),
         "per_command": per_command,
         "per_argument": per_argument,
-        "per_primitive": {name: _finite_or_none(v.item()) for name, v in primitive.compute().items()},
+        "per_primitive": {name: finite_or_none(v.item()) for name, v in primitive.compute().items()},
     }
 
 
@@ -134,10 +129,10 @@ def _reconstruction(ids: list[str], out_vecs: list[np.ndarray], pc_root: Path, *
     invalid.update(torch.tensor([s.invalid for s in scores], dtype=torch.bool))
     summary = chamfer.compute()
     return {
-        "cd_mean": _finite_or_none(summary["mean"].item()),
-        "cd_trimmed_mean": _finite_or_none(summary["trimmed_mean"].item()),
-        "cd_median": _finite_or_none(summary["median"].item()),
-        "invalid_ratio": _finite_or_none(invalid.compute().item()),
+        "cd_mean": finite_or_none(summary["mean"].item()),
+        "cd_trimmed_mean": finite_or_none(summary["trimmed_mean"].item()),
+        "cd_median": finite_or_none(summary["median"].item()),
+        "invalid_ratio": finite_or_none(invalid.compute().item()),
         "n_invalid": int(invalid.n_invalid),
         "invalid_shapes": {s.id: s.reason for s in scores if s.invalid},
         "chamfer": {s.id: s.chamfer for s in scores},

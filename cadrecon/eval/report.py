@@ -13,38 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
-# How each metric key is shown: label, scale, decimals. CDs are shown x10^3, as papers report them.
-METRIC_FORMATS = {
-    "acc_cmd": ("ACC cmd ↑", 100.0, 2),
-    "acc_param": ("ACC param ↑", 100.0, 2),
-    "acc_param_shapes": ("shapes in ACC param %", 100.0, 1),
-    "cd_mean": ("Mean CD ×10³ ↓", 1e3, 3),
-    "cd_trimmed_mean": ("Trimmed CD ×10³ ↓", 1e3, 3),
-    "cd_median": ("Med CD ×10³ ↓", 1e3, 3),
-    "invalid_ratio": ("IR % ↓", 100.0, 2),
-    # the cadrille protocol (cadrecon.metrics.cadrille): IoU, 8192-point unit-cube CD, its IR
-    "cadrille_iou_mean": ("cadrille IoU % ↑", 100.0, 2),
-    "cadrille_cd_mean": ("cadrille Mean CD ×10³ ↓", 1e3, 3),
-    "cadrille_cd_median": ("cadrille Med CD ×10³ ↓", 1e3, 3),
-    "cadrille_invalid_ratio": ("cadrille IR % ↓", 100.0, 2),
-    "cadrille_iou_invalid_ratio": ("cadrille no-IoU % ↓", 100.0, 2),
-    "acc_line": ("Line", 100.0, 2),
-    "acc_arc": ("Arc", 100.0, 2),
-    "acc_circle": ("Circle", 100.0, 2),
-    "acc_ext_plane": ("Ext-Plane", 100.0, 2),
-    "acc_ext_trans": ("Ext-Trans", 100.0, 2),
-    "acc_ext_extent": ("Ext-Extent", 100.0, 2),
-}
+from cadrecon.metrics.keys import METRIC_KEYS
 
 
 def format_metric(key: str, value: float | str | None) -> str:
-    """A cell: numbers by ``METRIC_FORMATS``; text (a cell formatted by its table) as it is."""
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "–"
+    """A cell: a number in its key's report style (:mod:`cadrecon.metrics.keys`: percentages,
+    CDs x10^3, as papers report them); text (a cell formatted by its table) as it is."""
     if isinstance(value, str):
         return value
-    _, scale, decimals = METRIC_FORMATS.get(key, (key, 1.0, 4))
-    return f"{value * scale:.{decimals}f}"
+    if key in METRIC_KEYS:
+        return METRIC_KEYS[key].format(value, "report")
+    return "–" if value is None or math.isnan(value) else f"{value:.4f}"
 
 
 @dataclass
@@ -60,8 +39,8 @@ class Figure:
 class Table:
     """Rows of metrics (row name -> {column key: value}) under a caption.
 
-    A value is a number (shown by ``METRIC_FORMATS``) or an already formatted string.
-    ``column_labels`` names columns that ``METRIC_FORMATS`` does not; ``sections`` maps a row to
+    A value is a number (shown as its key says, :func:`format_metric`) or an already formatted
+    string. ``column_labels`` names columns that are not metric keys; ``sections`` maps a row to
     the heading of the group it opens; ``row_classes`` marks rows (``paper``: numbers quoted from
     the paper, ``absent``: no finished run), which the HTML styles. ``figure`` is shown below it.
     """
@@ -76,7 +55,9 @@ class Table:
     figure: Figure | None = None
 
     def header(self, column: str) -> str:
-        return self.column_labels.get(column) or METRIC_FORMATS.get(column, (column,))[0]
+        if column in self.column_labels:
+            return self.column_labels[column]
+        return METRIC_KEYS[column].header("report") if column in METRIC_KEYS else column
 
 
 @dataclass

@@ -60,11 +60,11 @@ def score_retrieval(retrieval: ViewRetrieval, batches: Iterable[Mapping[str, Any
     """Metrics of retrieval's predictions over evaluation ``batches`` (the loaders' uint8 batches,
     so the views are the ones the model is shown), by the same protocol as the model's; returns
     the flat metrics and, per test id, the id of the training model retrieved."""
-    from cadrecon.metrics.suite import ProgramMetrics, finite_or_none
+    from cadrecon.metrics.suite import score_predictions
 
-    metrics = ProgramMetrics(geometry=True, workers=workers, seed=seed, protocols=protocols)
     retrieved: dict[str, str] = {}
-    try:
+
+    def predictions():
         for batch in batches:
             programs: list[np.ndarray] = []
             for row, sample_id in enumerate(batch["id"]):
@@ -72,9 +72,6 @@ def score_retrieval(retrieval: ViewRetrieval, batches: Iterable[Mapping[str, Any
                 index = retrieval.nearest(views)
                 programs.append(retrieval.programs[index])
                 retrieved[sample_id] = retrieval.ids[index]
-            metrics.update(programs, batch["cad"], points=batch["points"], ids=list(batch["id"]))
-        values = metrics.compute_flat()
-    finally:
-        metrics.close()
-    return {k: finite_or_none(float(v)) for k, v in values.items()}, retrieved
+            yield programs, batch["cad"], batch["points"], list(batch["id"])
 
+    return score_predictions(predictions(), workers=workers, seed=seed, protocols=protocols), retrieved

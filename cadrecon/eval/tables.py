@@ -30,43 +30,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from cadrecon.eval.report import Table
+from cadrecon.metrics.keys import METRIC_KEYS
 
 
 class TableSpecError(ValueError):
     """An ablation file's ``table`` section is malformed; the message names the file and key."""
-
-
-@dataclass(frozen=True)
-class MetricFormat:
-    label: str
-    scale: float = 1.0
-    decimals: int = 4
-
-
-# Every metric a sweep run records (the test stage's test_metrics.json plus parameter counts).
-PAPER_FORMATS: dict[str, MetricFormat] = {
-    "acc_cmd": MetricFormat("ACC cmd ↑"),
-    "acc_param": MetricFormat("ACC param ↑"),
-    "cd_mean": MetricFormat("Mean CD ↓"),
-    "cd_trimmed_mean": MetricFormat("Trimmed CD ↓"),
-    "cd_median": MetricFormat("Med CD ↓"),
-    "cd_median_ci_low": MetricFormat("Med CD 95% low"),
-    "cd_median_ci_high": MetricFormat("Med CD 95% high"),
-    "invalid_ratio": MetricFormat("IR ↓"),
-    "cadrille_iou_mean": MetricFormat("cadrille IoU ↑"),
-    "cadrille_cd_mean": MetricFormat("cadrille Mean CD ↓"),
-    "cadrille_cd_median": MetricFormat("cadrille Med CD ↓"),
-    "cadrille_invalid_ratio": MetricFormat("cadrille IR ↓"),
-    "cadrille_iou_invalid_ratio": MetricFormat("cadrille no-IoU ↓"),
-    "acc_line": MetricFormat("Line ↑"),
-    "acc_arc": MetricFormat("Arc ↑"),
-    "acc_circle": MetricFormat("Circle ↑"),
-    "acc_ext_plane": MetricFormat("Ext-Plane ↑"),
-    "acc_ext_trans": MetricFormat("Ext-Trans ↑"),
-    "acc_ext_extent": MetricFormat("Ext-Extent ↑"),
-    "params_trainable": MetricFormat("Params (M)", 1e-6, 2),
-    "params_total": MetricFormat("Params total (M)", 1e-6, 2),
-}
 
 
 @dataclass(frozen=True)
@@ -190,13 +158,13 @@ def _column(entry: Any, fail) -> ColumnSpec:
     if "text" in entry:
         return ColumnSpec(str(entry["text"]), str(entry.get("label", entry["text"])), is_metric=False)
     key = entry["metric"]
-    if key not in PAPER_FORMATS:
-        raise fail(f"unknown metric {key!r} (known: {', '.join(PAPER_FORMATS)})")
-    fmt = PAPER_FORMATS[key]
-    decimals = entry.get("decimals", fmt.decimals)
+    if key not in METRIC_KEYS:
+        raise fail(f"unknown metric {key!r} (known: {', '.join(METRIC_KEYS)})")
+    metric = METRIC_KEYS[key]
+    decimals = entry.get("decimals", metric.decimals("paper"))
     if not isinstance(decimals, int) or decimals < 0:
         raise fail(f"decimals of {key!r} must be a non-negative integer, got {decimals!r}")
-    return ColumnSpec(key, fmt.label, is_metric=True, decimals=decimals, scale=fmt.scale)
+    return ColumnSpec(key, metric.header("paper"), is_metric=True, decimals=decimals, scale=metric.scale("paper"))
 
 
 def _rows(entries: Any, columns: Sequence[ColumnSpec], fail) -> list[RowSpec]:
@@ -348,14 +316,14 @@ def plot_png(filled: FilledTable, with_paper: bool) -> bytes:
     assert spec.plot is not None, f"table {spec.name} has no plot section"
     rows = filled.rows  # a plotted table's rows all have variants and numeric labels
     xs = [float(r.spec.label) for r in rows]
-    groups = [[m for m in spec.plot.metrics if not m.startswith("cd_")],
-              [m for m in spec.plot.metrics if m.startswith("cd_")]]
+    groups = [[m for m in spec.plot.metrics if METRIC_KEYS[m].unit != "distance"],
+              [m for m in spec.plot.metrics if METRIC_KEYS[m].unit == "distance"]]
     groups = [g for g in groups if g]
     figure, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 3.6), squeeze=False)
     for axis, metrics in zip(axes[0], groups):
         for index, metric in enumerate(metrics):
             color = f"C{index}"
-            label = PAPER_FORMATS[metric].label
+            label = METRIC_KEYS[metric].header("paper")
             ys = [r.values.get(metric) for r in rows]
             points = [(x, y) for x, y in zip(xs, ys) if y is not None]
             if points:

@@ -9,7 +9,8 @@ is a wrong command at its row, and the rows after it are still compared one by o
 * ``ParameterAccuracy`` (ACC_param): per shape, over rows whose GT command is neither SOL nor EOS
   *and* whose predicted command is right, the share of used arguments (``CMD_ARGS_MASK``) with
   ``|pred - gt| < 3``; the Arc ccw flag ``f`` and the Ext boolean ``b`` and extent type ``u`` must
-  match exactly. Then the mean over shapes.
+  match exactly. Then the mean over shapes. ``ParameterCoverage``: the share of shapes that
+  have one.
 * ``CommandBreakdown``: DeepCAD's per-command and per-argument tables, pooled over all rows.
 * ``PrimitiveAccuracy``: the paper's per-primitive table (Line, Arc, Circle, Ext-Plane, Ext-Trans,
   Ext-Extent), pooled over rows.
@@ -190,7 +191,6 @@ class ParameterAccuracy(_ProgramMetric):
         self.add_state("acc_sum", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("n_shapes", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
         self.add_state("n_undefined", torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
-        self._defined_share = float("nan")
 
     def _accumulate(self, cmp: ProgramComparison) -> None:
         kept = cmp.arg_used & cmp.param_rows[..., None]  # (B, L, 16)
@@ -202,17 +202,18 @@ class ParameterAccuracy(_ProgramMetric):
         self.n_undefined += int((~defined).sum())
 
     def compute(self) -> Tensor:
-        # compute() sees the states summed over ranks; kept for defined_share()
-        counted = int(self.n_shapes + self.n_undefined)
-        self._defined_share = int(self.n_shapes) / counted if counted else float("nan")
         if self.nan_policy == "propagate" and self.n_undefined > 0:
             return torch.tensor(float("nan"), dtype=torch.float64, device=self.acc_sum.device)
         return self.acc_sum / self.n_shapes
 
-    def defined_share(self) -> float:
-        """The share of shapes the last :meth:`compute` averaged over (all ranks): ACC_param is
-        the accuracy on those; a constant program can score high on the few it matches."""
-        return self._defined_share
+
+class ParameterCoverage(ParameterAccuracy):
+    """The share of shapes that have an ACC_param (a right curve/Ext command): ACC_param is the
+    accuracy on those, and a constant program can score high on the few it matches. NaN before
+    any update."""
+
+    def compute(self) -> Tensor:
+        return self.n_shapes.double() / (self.n_shapes + self.n_undefined).double()
 
 
 class CommandBreakdown(_ProgramMetric):

@@ -1,137 +1,188 @@
 """The metrics of one evaluation stage, fed with decoded programs and GT point clouds.
 
-``ProgramMetrics`` bundles ACC_cmd, ACC_param, the per-primitive accuracies and, when
-``geometry`` is on, the geometric metrics of each protocol in ``protocols`` (each prediction
-built into a solid in the kernel's worker pool, one pool per stage so its start-up is paid
-once): ``deepcad``, the Chamfer distance and invalid rate of DeepCAD's ``evaluate_ae_cd.py``
-(keys ``cd_mean``, ``cd_trimmed_mean``, ``cd_median``, ``invalid_ratio``), and ``cadrille``,
-the IoU and unit-cube Chamfer distance of cadrille's ``evaluate.py`` against the GT program's
-own mesh (keys ``cadrille_iou_mean``, ``cadrille_cd_mean``, ``cadrille_cd_median``,
-``cadrille_invalid_ratio``, ``cadrille_iou_invalid_ratio``). Every member is a torchmetrics
-``Metric``, so values are exact under DDP.
+``ProgramMetrics`` is a torchmetrics ``MetricCollection`` of ACC_cmd, ACC_param, the
+per-primitive accuracies and, when ``geometry`` is on, the geometric metrics of each protocol in
+``protocols``: ``deepcad``, the Chamfer distance and invalid rate of DeepCAD's
+``evaluate_ae_cd.py``, and ``cadrille``, the IoU and unit-cube Chamfer distance of cadrille's
+``evaluate.py`` against the GT program's own mesh. Every member is a ``Metric`` whose states
+reduce across ranks, so values are exact under DDP.
+
+Each number the collection reports is declared once, with its label and unit, in
+:mod:`cadrecon.metrics.keys`; :data:`METRICS` (the family's registry) says which metric fills which key. Adding a metric
+is a key there and a :class:`Member` registered here; reports, the paper's tables and the sweep
+pick it up.
+
+Building predictions into solids is the expensive part; the collection does not own a kernel
+worker pool but is lent one per :meth:`ProgramMetrics.update` (the LightningModule's, which also
+chooses among a beam's candidates with it: one pool per stage, its start-up paid once).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
+from torchmetrics import Metric, MetricCollection
 
-from cadrecon.metrics.accuracy import CommandAccuracy, ParameterAccuracy, PrimitiveAccuracy, pad_programs
+from cadrecon.io import finite_or_none
+from cadrecon.metrics.accuracy import (
+    CommandAccuracy,
+    ParameterAccuracy,
+    ParameterCoverage,
+    PrimitiveAccuracy,
+    pad_programs,
+)
 from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, VolumetricIoU
+from cadrecon.registry import Registry
 
 PROTOCOLS = ("deepcad", "cadrille")
 
-# keys of the flat result, as the paper's tables and DeepCAD's report name them
-PRIMITIVE_KEYS = {"Line": "acc_line", "Arc": "acc_arc", "Circle": "acc_circle", "Ext-Plane": "acc_ext_plane",
-                  "Ext-Trans": "acc_ext_trans", "Ext-Extent": "acc_ext_extent"}
+
+@dataclass(frozen=True)
+class Member:
+    """A metric of the collection: what feeds it and which keys its ``compute()`` fills.
+
+    ``keys`` maps an entry of ``compute()``'s dict (None: the value itself) to the name of its
+    key in :data:`~cadrecon.metrics.keys.METRIC_KEYS`.
+    ``protocol`` None means the metric is fed ``(padded predictions, padded targets)``;
+    otherwise ``feed`` turns that protocol's per-shape scores into the metric's update input.
+    """
+
+    make: Callable[[], Metric]
+    keys: Mapping[str | None, str]
+    protocol: str | None = None
+    feed: Callable[[list], Tensor] | None = field(default=None, repr=False)
+
+    def __call__(self) -> Metric:
+        return self.make()
 
 
-class ProgramMetrics(nn.Module):
-    """Metrics of predicted programs against GT programs (and GT surface points)."""
+def _chamfers(scores: list) -> Tensor:
+    return torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64)
 
-    def __init__(self, prefix: str = "", geometry: bool = True, workers: int = 2, timeout_s: float = 30.0,
-                 seed: int = 0, protocols: Sequence[str] = ("deepcad",)) -> None:
-        super().__init__()
+
+def _invalid_flags(scores: list) -> Tensor:
+    return torch.tensor([s.invalid for s in scores])
+
+
+def _ious(scores: list) -> Tensor:
+    return torch.tensor([math.nan if s.iou is None else s.iou for s in scores], dtype=torch.float64)
+
+
+# A registered entry is a Member: calling it makes its metric, its fields say what feeds it
+# and which keys it fills.
+METRICS: Registry[Metric] = Registry("metric")
+METRICS.register("acc_cmd")(Member(CommandAccuracy, {None: "acc_cmd"}))
+# "omit": a shape without an eligible row (every command wrong) is left out of the mean
+# rather than turning the whole run's ACC_param into NaN, as DeepCAD's script would.
+METRICS.register("acc_param")(Member(partial(ParameterAccuracy, nan_policy="omit"), {None: "acc_param"}))
+METRICS.register("acc_param_shapes")(Member(ParameterCoverage, {None: "acc_param_shapes"}))
+METRICS.register("primitives")(Member(PrimitiveAccuracy, {
+    "Line": "acc_line", "Arc": "acc_arc", "Circle": "acc_circle", "Ext-Plane": "acc_ext_plane",
+    "Ext-Trans": "acc_ext_trans", "Ext-Extent": "acc_ext_extent"}))
+METRICS.register("chamfer")(Member(ChamferDistance, {
+    "mean": "cd_mean", "trimmed_mean": "cd_trimmed_mean", "median": "cd_median",
+    "median_ci_low": "cd_median_ci_low", "median_ci_high": "cd_median_ci_high"}, "deepcad", _chamfers))
+METRICS.register("invalid")(Member(InvalidRate, {None: "invalid_ratio"}, "deepcad", _invalid_flags))
+METRICS.register("cadrille_iou")(Member(VolumetricIoU, {
+    "mean": "cadrille_iou_mean", "invalid_ratio": "cadrille_iou_invalid_ratio"}, "cadrille", _ious))
+METRICS.register("cadrille_chamfer")(Member(ChamferDistance, {
+    "mean": "cadrille_cd_mean", "median": "cadrille_cd_median"}, "cadrille", _chamfers))
+METRICS.register("cadrille_invalid")(Member(InvalidRate, {None: "cadrille_invalid_ratio"}, "cadrille",
+                                            _invalid_flags))
+
+
+def _score_deepcad(ids, programs, target, points, seed, pool) -> list:
+    if points is None:
+        raise ValueError("the deepcad protocol needs the GT points of each sample")
+    from cadrecon.metrics.reconstruction import score_reconstructions
+
+    return score_reconstructions(ids, programs, list(points.detach().cpu().numpy()), seed=seed, pool=pool)
+
+
+def _score_cadrille(ids, programs, target, points, seed, pool) -> list:
+    from cadrecon.cad.constrained import truncate_at_eos
+    from cadrecon.metrics.cadrille import score_cadrille
+
+    gt_programs = [truncate_at_eos(row) for row in target.detach().cpu().numpy()]
+    return score_cadrille(ids, programs, gt_programs, seed=seed, pool=pool)
+
+
+# protocol -> (ids, programs, padded GT programs, GT points, seed, pool) -> per-shape scores
+SCORERS: dict[str, Callable[..., list]] = {"deepcad": _score_deepcad, "cadrille": _score_cadrille}
+
+
+class ProgramMetrics(MetricCollection):
+    """Metrics of predicted programs against GT programs (and GT surface points).
+
+    ``compute()`` -> ``{prefix + key: float64 scalar}`` for the keys its members fill.
+    """
+
+    def __init__(self, prefix: str = "", geometry: bool = True, seed: int = 0,
+                 protocols: Sequence[str] = ("deepcad",)) -> None:
         unknown = [p for p in protocols if p not in PROTOCOLS]
         if unknown or not protocols:
             raise ValueError(f"protocols must be a non-empty subset of {list(PROTOCOLS)}, got {list(protocols)}")
-        self.prefix = prefix
+        members = {name: METRICS.get(name) for name in METRICS}
+        kept = {name: member() for name, member in members.items()
+                if member.protocol is None or (geometry and member.protocol in protocols)}
+        # compute groups off: the members' states differ, and each is updated with its own input
+        super().__init__(kept, prefix=prefix, compute_groups=False)
         self.geometry = geometry
         self.protocols = tuple(protocols)
-        self.workers, self.timeout_s, self.seed = workers, timeout_s, seed
-        self.acc_cmd = CommandAccuracy()
-        # "omit": a shape without an eligible row (every command wrong) is left out of the mean
-        # rather than turning the whole run's ACC_param into NaN, as DeepCAD's script would.
-        self.acc_param = ParameterAccuracy(nan_policy="omit")
-        self.primitives = PrimitiveAccuracy()
-        if geometry and "deepcad" in self.protocols:
-            self.chamfer = ChamferDistance()
-            self.invalid = InvalidRate()
-        if geometry and "cadrille" in self.protocols:
-            self.cadrille_chamfer = ChamferDistance()
-            self.cadrille_invalid = InvalidRate()
-            self.cadrille_iou = VolumetricIoU()
-        self._pool = None
+        self.seed = seed
 
     def update(self, programs: Sequence[np.ndarray], target: Tensor, points: Tensor | None = None,
-               ids: Sequence[str] | None = None) -> None:
+               ids: Sequence[str] | None = None, pool=None) -> None:
         """programs: B unpadded (N_i, 17) predictions; target (B, L, 17) padded GT; points (B, M, 3)
-        GT surface points (the deepcad protocol's GT)."""
+        GT surface points (the deepcad protocol's GT); pool: the kernel
+        :class:`~cadrecon.cad.pool.WorkerPool` that builds the predictions (with ``geometry``)."""
         preds = pad_programs(programs).to(target.device)
         target = target.long()
-        self.acc_cmd.update(preds, target)
-        self.acc_param.update(preds, target)
-        self.primitives.update(preds, target)
-        if not self.geometry:
-            return
-        ids = list(ids) if ids is not None else [str(i) for i in range(len(programs))]
-        if "deepcad" in self.protocols:
-            if points is None:
-                raise ValueError("the deepcad protocol needs the GT points of each sample")
-            from cadrecon.metrics.reconstruction import score_reconstructions
+        scores: dict[str, list] = {}
+        if self.geometry:
+            if pool is None:
+                raise ValueError("geometric metrics build every prediction: pass the kernel worker pool")
+            ids = list(ids) if ids is not None else [str(i) for i in range(len(programs))]
+            scores = {protocol: SCORERS[protocol](ids, list(programs), target, points, self.seed, pool)
+                      for protocol in self.protocols}
+        for name, metric in self.items(keep_base=True, copy_state=False):
+            member = METRICS.get(name)
+            if member.protocol is None:
+                metric.update(preds, target)
+            else:
+                metric.update(member.feed(scores[member.protocol]))
 
-            scores = score_reconstructions(ids, list(programs), list(points.detach().cpu().numpy()),
-                                           seed=self.seed, pool=self.worker_pool())
-            self.chamfer.update(torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64))
-            self.invalid.update(torch.tensor([s.invalid for s in scores]))
-        if "cadrille" in self.protocols:
-            from cadrecon.cad.constrained import truncate_at_eos
-            from cadrecon.metrics.cadrille import score_cadrille
-
-            gt_programs = [truncate_at_eos(row) for row in target.detach().cpu().numpy()]
-            scores = score_cadrille(ids, list(programs), gt_programs, seed=self.seed, pool=self.worker_pool())
-            self.cadrille_chamfer.update(torch.tensor([s.chamfer for s in scores if not s.invalid],
-                                                      dtype=torch.float64))
-            self.cadrille_invalid.update(torch.tensor([s.invalid for s in scores]))
-            self.cadrille_iou.update(torch.tensor([float("nan") if s.iou is None else s.iou for s in scores],
-                                                  dtype=torch.float64))
-
-    def worker_pool(self):
-        """The kernel worker pool that builds the predictions, started on first use and shut down
-        by :meth:`close` (so a caller that builds the same programs, e.g. to choose among a
-        beam's candidates, can share it)."""
-        if self._pool is None:
-            from cadrecon.cad.pool import WorkerPool
-
-            self._pool = WorkerPool(workers=self.workers, timeout_s=self.timeout_s)
-        return self._pool
-
-    def compute_flat(self) -> dict[str, Tensor]:
-        """``{prefix + key: scalar}`` with the keys of ``cadrecon eval deepcad``."""
-        out = {"acc_cmd": self.acc_cmd.compute(), "acc_param": self.acc_param.compute()}
-        # ACC_param averages over the shapes with a right curve/Ext command only: the share of
-        # shapes it covers says what it is the accuracy of (a constant program may cover few)
-        out["acc_param_shapes"] = self.acc_param.defined_share()
-        for name, value in self.primitives.compute().items():
-            out[PRIMITIVE_KEYS.get(name, name)] = value
-        if self.geometry and "deepcad" in self.protocols:
-            chamfer = self.chamfer.compute()
-            out.update(cd_mean=chamfer["mean"], cd_trimmed_mean=chamfer["trimmed_mean"],
-                       cd_median=chamfer["median"], cd_median_ci_low=chamfer["median_ci_low"],
-                       cd_median_ci_high=chamfer["median_ci_high"], invalid_ratio=self.invalid.compute())
-        if self.geometry and "cadrille" in self.protocols:
-            chamfer, iou = self.cadrille_chamfer.compute(), self.cadrille_iou.compute()
-            out.update(cadrille_iou_mean=iou["mean"], cadrille_cd_mean=chamfer["mean"],
-                       cadrille_cd_median=chamfer["median"], cadrille_invalid_ratio=self.cadrille_invalid.compute(),
-                       cadrille_iou_invalid_ratio=iou["invalid_ratio"])
-        return {self.prefix + k: v.double() if torch.is_tensor(v) else torch.tensor(v, dtype=torch.float64)
-                for k, v in out.items()}
-
-    def reset(self) -> None:
-        for metric in self.children():  # every member is a Metric
-            metric.reset()
-        self.close()
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.close()
-            self._pool = None
+    def compute(self) -> dict[str, Tensor]:
+        out = {}
+        for name, metric in self.items(keep_base=True, copy_state=False):
+            value = metric.compute()
+            for entry, key in METRICS.get(name).keys.items():
+                result = value if entry is None else value[entry]
+                out[self._set_name(key)] = result.double()
+        return out
 
 
-def finite_or_none(value: float) -> float | None:
-    """JSON has no NaN: report a metric that could not be computed as null."""
-    return None if value is None or math.isnan(value) else float(value)
+def json_ready(values: Mapping[str, Tensor]) -> dict[str, float | None]:
+    """A computed collection as JSON values (NaN -> null)."""
+    return {k: finite_or_none(float(v)) for k, v in values.items()}
+
+
+def score_predictions(batches: Iterable[tuple[Sequence[np.ndarray], Tensor, Tensor | None, Sequence[str]]], *,
+                      workers: int = 2, timeout_s: float = 30.0, seed: int = 0,
+                      protocols: Sequence[str] = ("deepcad",)) -> dict[str, float | None]:
+    """Every metric of ``protocols`` over ``(programs, target, points, ids)`` batches (as
+    :meth:`ProgramMetrics.update` takes them), built in a pool of its own -> JSON values; for
+    predictors outside a LightningModule (the baselines), scored as the model's test is."""
+    from cadrecon.cad.pool import WorkerPool
+
+    metrics = ProgramMetrics(geometry=True, seed=seed, protocols=protocols)
+    with WorkerPool(workers=workers, timeout_s=timeout_s) as pool:
+        for programs, target, points, ids in batches:
+            metrics.update(programs, target, points=points, ids=ids, pool=pool)
+    return json_ready(metrics.compute())

@@ -235,14 +235,29 @@ class CadReconModule(pl.LightningModule):
         hp = self.hparams
         # Validation runs every epoch: sequence metrics only; the test adds the solids.
         self.val_metrics = ProgramMetrics(prefix="val/", geometry=False)
-        self.test_metrics = ProgramMetrics(prefix="test/", geometry=hp.eval_geometry, workers=hp.eval_workers,
-                                           timeout_s=hp.eval_timeout_s, seed=hp.eval_seed,
+        self.test_metrics = ProgramMetrics(prefix="test/", geometry=hp.eval_geometry, seed=hp.eval_seed,
                                            protocols=hp.protocols if hp.eval_geometry else ("deepcad",))
+        self._kernel_pool = None
+
+    def kernel_pool(self):
+        """The kernel worker pool that builds this stage's predictions: the test metrics' solids
+        and the beam candidates ``choose_buildable`` ranks (one pool, its start-up paid once),
+        started on first use and shut down by :meth:`close_kernel_pool` at the stage's end."""
+        if self._kernel_pool is None:
+            from cadrecon.cad.pool import WorkerPool
+
+            self._kernel_pool = WorkerPool(workers=self.hparams.eval_workers, timeout_s=self.hparams.eval_timeout_s)
+        return self._kernel_pool
+
+    def close_kernel_pool(self) -> None:
+        if self._kernel_pool is not None:
+            self._kernel_pool.close()
+            self._kernel_pool = None
 
     def decode(self, out: Mapping[str, Tensor], choose_buildable: bool = False) -> list[np.ndarray]:
         """Logits -> one unpadded (N, 17) program per sample (constrained or argmax); with
-        ``choose_buildable`` the constrained beam's most probable valid solid, built in the test
-        metrics' kernel worker pool (up until :meth:`close_decode_pool`)."""
+        ``choose_buildable`` the constrained beam's most probable valid solid, built in
+        :meth:`kernel_pool`."""
         from cadrecon.cad.constrained import argmax_decode, constrained_candidates, most_buildable, truncate_at_eos
 
         commands = out["command_logits"].detach().float().cpu().numpy()
@@ -251,12 +266,8 @@ class CadReconModule(pl.LightningModule):
             return [truncate_at_eos(argmax_decode(c, a)) for c, a in zip(commands, args)]
         candidates = [constrained_candidates(c, a, beam_size=self.hparams.beam_size) for c, a in zip(commands, args)]
         if choose_buildable:
-            # the test metrics build every prediction in this pool too: one pool, not two
-            return most_buildable(candidates, self.test_metrics.worker_pool())
+            return most_buildable(candidates, self.kernel_pool())
         return [options[0] for options in candidates]
-
-    def close_decode_pool(self) -> None:
-        self.test_metrics.close()
 
     def _evaluate(self, batch: Mapping[str, Any], metrics, stage: str) -> dict[str, Any]:
         out = self(batch)
@@ -265,14 +276,15 @@ class CadReconModule(pl.LightningModule):
         self.log(f"{stage}/loss", losses["loss"], batch_size=batch_size, sync_dist=False, on_epoch=True,
                  on_step=False)
         programs = self.decode(out, choose_buildable=stage == "test" and self.hparams.choose_buildable)
-        metrics.update(programs, batch["cad"], points=batch.get("points"), ids=batch["id"])
+        metrics.update(programs, batch["cad"], points=batch.get("points"), ids=batch["id"],
+                       pool=self.kernel_pool() if metrics.geometry else None)
         return {"programs": programs, "view_weights": out["view_weights"].detach().cpu()}
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         self._evaluate(batch, self.val_metrics, "val")
 
     def on_validation_epoch_end(self) -> None:
-        results = self.val_metrics.compute_flat()
+        results = self.val_metrics.compute()
         self.log_dict(results, sync_dist=False)
         self.val_metrics.reset()
         if self.trainer.state.fn == "validate" and self.trainer.is_global_zero:
@@ -283,9 +295,10 @@ class CadReconModule(pl.LightningModule):
         return {"id": batch["id"], **self._evaluate(batch, self.test_metrics, "test")}
 
     def on_test_epoch_end(self) -> None:
-        results = self.test_metrics.compute_flat()
+        results = self.test_metrics.compute()
         self.log_dict(results, sync_dist=False)
-        self.test_metrics.reset()  # also shuts down the kernel worker pool
+        self.test_metrics.reset()
+        self.close_kernel_pool()
         if self.trainer.is_global_zero:
             self._write_metrics_json("test", results)
 
@@ -302,4 +315,4 @@ class CadReconModule(pl.LightningModule):
                 "view_index": batch["view_index"].cpu()}
 
     def on_predict_epoch_end(self) -> None:
-        self.close_decode_pool()
+        self.close_kernel_pool()

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from cadrecon.errors import check_output_dir, usage_errors
-from cadrecon.io import write_json_atomic
+from cadrecon.io import write_atomic, write_json_atomic
 from cadrecon.logs import log_to_stderr
 from cadrecon.reconstruct.errors import ReconstructError
 from cadrecon.reconstruct.inputs import MAX_FRAMES
@@ -171,7 +171,7 @@ def _predict(model, images: np.ndarray, intrinsics: np.ndarray, extrinsics: np.n
     try:  # a STEP file is the point: of the beam's programs, the most probable valid solid
         program = np.asarray(model.module.decode(out, choose_buildable=True)[0], dtype=np.int64)
     finally:
-        model.module.close_decode_pool()
+        model.module.close_kernel_pool()
     return program, out["view_weights"][0].float().cpu().numpy()
 
 
@@ -238,7 +238,7 @@ def reconstruct(ckpt: str, out: str, images: Sequence[str] | None = None, video:
             (out_dir / stale).unlink(missing_ok=True)
         np.save(out_dir / "program.npy", program)
         description = describe_program(program)
-        (out_dir / "program.json").write_text(json.dumps(description, indent=1) + "\n")
+        write_atomic(out_dir / "program.json", json.dumps(description, indent=1) + "\n")
         with timer.stage("build_solid"):
             solid = build_solid_files(program, out_dir, timeout)
 

@@ -7,13 +7,13 @@ Like ``cadrecon cad ...`` it takes files and folders, never stops on a bad model
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from cadrecon.cad.cli import REPORT_NAME, find_sources
 from cadrecon.cad.deepcad_io import VECTOR_SUFFIXES, deepcad_id, id_file_name, read_vector_file
 from cadrecon.cad.errors import CadError
+from cadrecon.io import write_json_atomic
 
 
 def previews(src: list[str], out: str, n: int = 16, size: int = 256) -> dict[str, dict[str, object]]:
@@ -44,8 +44,7 @@ def previews(src: list[str], out: str, n: int = 16, size: int = 256) -> dict[str
             report[data_id] = {"status": error.status, "reason": error.reason}
             continue
         report[data_id] = {"status": "ok", "reason": None, "renderer": used, "file": str(target)}
-    with open(out_dir / REPORT_NAME, "w") as fp:
-        json.dump(report, fp, indent=1, sort_keys=True)
+    write_json_atomic(out_dir / REPORT_NAME, report, sort_keys=True)
     drawn = sum(entry["status"] == "ok" for entry in report.values())
     print(f"previews: {drawn} of {len(report)} drawn -> {out_dir}", file=sys.stderr)
     return report
