@@ -177,7 +177,7 @@ def stage_costs(n: int) -> dict[str, float]:
     """CPU ms per model of each stage of the builder's per-model job, in this process."""
     from cadrecon.cad.kernel import build_solid
     from cadrecon.cad.mesh import PROTOCOL_TESSELLATION, sample_surface, tessellate
-    from cadrecon.data.build import encode_png, process_renderer, render_tessellation
+    from cadrecon.data.sample_job import encode_png, process_renderer, render_tessellation
     from cadrecon.data.sources import SynthSource
     from cadrecon.render import HandheldOrbit
 

@@ -22,7 +22,8 @@ from PIL import Image
 from scipy.ndimage import binary_dilation, binary_erosion
 
 from cadrecon.cad.constants import EOS_IDX, N_POINTS_GT
-from cadrecon.data.build import BuildError, BuildSettings, build_shards, merge_manifests, model_seed
+from cadrecon.data.build import BuildError, build_shards, merge_manifests
+from cadrecon.data.sample_job import BuildSettings, model_seed
 from cadrecon.data.sources import SOURCES, DeepCADSource, ModelRef, SourceModel, SynthSource, hash_split, shard_key
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,9 +20,10 @@ import torch
 
 from cadrecon.cad.constants import EOS_IDX, MAX_TOTAL_LEN, N_POINTS_GT
 from cadrecon.data.batch import resize_views
-from cadrecon.data.build import BuildSettings, build_shards
+from cadrecon.data.build import build_shards
 from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.data.reading import ShardError
+from cadrecon.data.sample_job import BuildSettings
 from cadrecon.data.sources import DeepCADSource
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from cadrecon.cad.constants import CIRCLE_IDX, EOS_IDX, EXT_IDX, PAD_VAL, SOL_IDX
-from cadrecon.data.build import encode_png, write_shard
+from cadrecon.data.build import write_shard
 from cadrecon.data.datamodule import ShardDataModule
 from cadrecon.data.reading import ShardError
+from cadrecon.data.sample_job import encode_png
 
 FRAMES, SIZE, POINTS = 4, 28, 32
 DEPTH_SCALE = 0.001  # world units per count

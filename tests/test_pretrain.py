@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from cadrecon.data.build import BuildError, BuildSettings, build_shards, quantize_depth
+from cadrecon.data.build import BuildError, build_shards
+from cadrecon.data.sample_job import BuildSettings, quantize_depth
 from cadrecon.data.sources import SynthSource
 from cadrecon.models.backbones.checkpoint import CheckpointMismatchError, load_backbone_weights
 from cadrecon.quickstart import split_samples

@@ -38,7 +38,8 @@ def build(source: str, out: str, seed: int = 0, views: int = 36, size: int = 224
     and writes OUT/manifest.part-PART.json (join them with ``cadrecon data merge``). The options
     of each SOURCE are its registered ``options`` (given as keyword arguments here; None: not given).
     """
-    from cadrecon.data.build import BuildSettings, build_shards
+    from cadrecon.data.build import build_shards
+    from cadrecon.data.sample_job import BuildSettings
     from cadrecon.data.sources import SOURCES, build_source
 
     if source not in SOURCES:
