@@ -43,7 +43,9 @@ sys.path[:0] = [str(ROOT), str(Path(__file__).resolve().parent)]
 from bench_backbone import analytic_flops  # noqa: E402  (the one FLOP formula of the project)
 
 from cadrecon.models.backbones import build as build_backbone  # noqa: E402
-from cadrecon.sweep import fingerprint, load_ablation, parameter_counts, plan_sweep  # noqa: E402
+from cadrecon.sweep.ablation import load_ablation  # noqa: E402
+from cadrecon.sweep.configs import fingerprint, parameter_counts  # noqa: E402
+from cadrecon.sweep.plan import plan_sweep  # noqa: E402
 
 PAPER_MODELS = 208_853
 SPLITS = {"train": 0.90, "validation": 0.05, "test": 0.05}  # the paper's split

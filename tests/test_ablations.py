@@ -11,7 +11,9 @@ import pytest
 import yaml
 from conftest import FIXTURES, ROOT
 
-from cadrecon.sweep import AblationError, ConfigResolver, fingerprint, load_ablation, place, plan_sweep
+from cadrecon.sweep.ablation import AblationError, load_ablation
+from cadrecon.sweep.configs import ConfigResolver, fingerprint, place
+from cadrecon.sweep.plan import plan_sweep
 
 ABLATIONS = sorted((ROOT / "ablations").glob("*.yaml"))
 PAPER = FIXTURES.parent / "paper" / "vggt-cad.tex"

@@ -17,7 +17,8 @@ from cadrecon.eval.report_command import report
 from cadrecon.eval.runs import VariantPaths
 from cadrecon.eval.tables import TableSpec, TableSpecError
 from cadrecon.io import write_json_atomic
-from cadrecon.sweep import load_ablation, rebuild_summary
+from cadrecon.sweep.ablation import load_ablation
+from cadrecon.sweep.records import rebuild_summary
 
 METRICS = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio")
 

@@ -12,10 +12,9 @@ import pytest
 import yaml
 from conftest import ROOT
 
-from cadrecon import sweep as sweep_module
 from cadrecon.eval.runs import SWEEP_FILE, VariantPaths
 from cadrecon.io import read_json
-from cadrecon.sweep import sweep
+from cadrecon.sweep import main, runner, sweep
 
 QUICKSTART = ROOT / "configs" / "quickstart.yaml"
 TINY = ROOT / "tests" / "configs" / "tiny.yaml"
@@ -71,7 +70,7 @@ class FakeCommands:
 @pytest.fixture
 def fake(monkeypatch) -> FakeCommands:
     commands = FakeCommands()
-    monkeypatch.setattr(sweep_module, "_run_logged", commands)
+    monkeypatch.setattr(runner, "_run_logged", commands)
     return commands
 
 
@@ -104,10 +103,10 @@ def test_each_distinct_model_trains_once_and_each_distinct_test_runs_once(tmp_pa
 
 def test_a_failed_variant_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch):
     commands = FakeCommands(fail=("max_pool",))
-    monkeypatch.setattr(sweep_module, "_run_logged", commands)
+    monkeypatch.setattr(runner, "_run_logged", commands)
     out = tmp_path / "sweep"
     with pytest.raises(SystemExit) as exit_status:
-        sweep_module.main([str(_ablation(tmp_path)), "-o", str(out), "--scale", "quickstart", "--config", str(TINY)])
+        main([str(_ablation(tmp_path)), "-o", str(out), "--scale", "quickstart", "--config", str(TINY)])
     assert exit_status.value.code == 1
     failed = read_json(VariantPaths(out / "max_pool").record)
     assert failed["status"] == "failed" and "cadrecon fit failed" in failed["error"] and "boom" in failed["error"]
@@ -274,7 +273,7 @@ def test_slurm_two_nodes_of_four_gpus_with_shards_from_a_url(tmp_path, monkeypat
             metrics.write_text(json.dumps({"acc_cmd": 0.5}))
         return 0
 
-    monkeypatch.setattr(sweep_module, "_run_logged", run_logged)
+    monkeypatch.setattr(runner, "_run_logged", run_logged)
     sweep(str(ablation), str(out), scale="paper", shards=url, nodes=2, srun=True, only=["attention"])
     fit_command, test_command = commands
     assert fit_command[:2] == ["srun", "--kill-on-bad-exit=1"] and fit_command[4:6] == ["cadrecon.cli", "fit"]
