@@ -182,10 +182,10 @@ def protocol_speed(rounds: int = 3) -> list[str]:
 def decoding_cost_serial() -> str:
     """Where the deepcad protocol's extra time goes, in one process over the fuzz files: the shapes
     both decoders build, and the ones only DeepCAD's decoding builds."""
-    from cadrecon.metrics.reconstruction import SampleJob
+    from cadrecon.metrics.reconstruction import DeepcadJob
 
     ids, outs, _ = _results(FIXTURES / "fuzz")
-    lenient, strict = SampleJob(), SampleJob(strict=True)
+    lenient, strict = DeepcadJob(), DeepcadJob(strict=True)
     lenient(("warm-up", outs[0]))
     strict(("warm-up", outs[0]))
     both, only_lenient = [0, 0.0, 0.0], [0, 0.0]

@@ -48,7 +48,7 @@ class ShapeScore:
 
 
 @dataclass(frozen=True)
-class SampleJob:
+class DeepcadJob:
     """Build one predicted vector and sample it as ``evaluate_ae_cd.py``'s ``process_one``,
     picklable for the kernel's worker pool. Called with ``(name, vec)``; returns
     ``(CREATE_FAILED | CONVERT_FAILED, reason)`` or ``(None, points (n_points, 3))``."""
@@ -113,7 +113,7 @@ def score_reconstructions(
             tasks.append((shape_id, np.asarray(vec)))
             task_shape.append(index)
 
-    job = SampleJob(n_points=n_points, seed=seed, strict=strict)
+    job = DeepcadJob(n_points=n_points, seed=seed, strict=strict)
     own_pool = pool is None
     pool = WorkerPool(workers=workers, timeout_s=timeout_s) if own_pool else pool
     try:
