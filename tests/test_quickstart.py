@@ -11,7 +11,8 @@ import pytest
 
 @pytest.mark.slow
 def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> None:
-    from cadrecon.quickstart import REPORTED, quickstart
+    from cadrecon.metrics.keys import SUMMARY_KEYS
+    from cadrecon.quickstart import quickstart
 
     out = tmp_path / "quickstart"
     cad_json = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "deepcad" / "cad_json"
@@ -19,7 +20,8 @@ def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> No
                         deepcad_json=str(cad_json))
     written = json.loads((out / "metrics.json").read_text())
     assert written == json.loads(json.dumps(result))
-    assert set(written["model"]) == set(REPORTED) == set(written["baseline"]) == set(written["retrieval"])
+    assert list(written["model"]) == list(SUMMARY_KEYS)
+    assert set(SUMMARY_KEYS) == set(written["baseline"]) == set(written["retrieval"])
     for scores in (written["model"], written["baseline"], written["retrieval"]):
         assert 0.0 <= scores["acc_cmd"] <= 1.0 and 0.0 <= scores["invalid_ratio"] <= 1.0
         assert 0.0 <= scores["cadrille_invalid_ratio"] <= 1.0  # both protocols
