@@ -130,34 +130,25 @@ def reader_lines(result: dict[str, Any], command: str) -> list[str]:
     return [
         READER_HEADING,
         "",
-        f"- date: {datetime.date.today().isoformat()}; machine: {cpu_model()}, {os.cpu_count()} cores, shared "
-        f"with other engineers' jobs (load average {os.getloadavg()[0]:.1f} at the end)",
+        f"- date: {datetime.date.today().isoformat()}; machine: {cpu_model()}, {os.cpu_count()} cores "
+        f"(load average {os.getloadavg()[0]:.1f} at the end)",
         f"- command: `{command}`",
         f"- training loader, 0 workers, batch 8 of 8 views of 36 at {SIZE}^2, {result['samples']} samples per run, "
         f"median of {result['rounds']} alternating runs, each in a fresh process",
         "",
         "| reader | samples/s wall | samples per CPU-second |",
-        "|---|---|---|",
-        f"| hand-written ustar reader (git `{result['revision']}`) | {m['old']['per_s_wall']:.0f} | "
-        f"{m['old']['per_cpu_s']:.0f} |",
-        f"| webdataset tar stages + fast PNG decoder stage, SHA-256 checked | {m['new']['per_s_wall']:.0f} | "
-        f"{m['new']['per_cpu_s']:.0f} |",
+        "|---|---:|---:|",
+        f"| git `{result['revision']}` (baseline) | {m['old']['per_s_wall']:.0f} | {m['old']['per_cpu_s']:.0f} |",
+        f"| this tree, SHA-256 checked | {m['new']['per_s_wall']:.0f} | {m['new']['per_cpu_s']:.0f} |",
         f"| same, `verify_checksums: false` | {m['new, no checksum']['per_s_wall']:.0f} | "
         f"{m['new, no checksum']['per_cpu_s']:.0f} |",
         "",
-        f"New / old: {ratio:.2f}x wall, {ratio_cpu:.2f}x per CPU-second.",
+        f"This tree / baseline: {ratio:.2f}x wall, {ratio_cpu:.2f}x per CPU-second.",
         f"SHA-256 of the local shards: {result['sha_mib_per_s']:.0f} MiB/s, {result['sha_ms_per_sample']:.2f} ms "
-        f"per sample, {100 * result['sha_ms_per_sample'] * m['new']['per_cpu_s'] / 1000:.0f}% of the new loader's "
+        f"per sample, {100 * result['sha_ms_per_sample'] * m['new']['per_cpu_s'] / 1000:.0f}% of the loader's "
         "CPU time per sample, paid once per shard per process (loader workers share the flag), so in the first "
         f"epoch only: this run reads each of its {result['dataset_samples']} samples several times, and the gap "
         "between the rows with and without the check is mostly this machine's run-to-run noise.",
-        "",
-        "Where the time goes (`python -m cProfile` of one shard): webdataset reads members with `tarfile`'s",
-        "stream mode, about 30 us of Python per member (header parse and checksum, data in 10 KiB reads) where",
-        f"the deleted ustar reader spent 7 us; a sample has {VIEWS + 5} members, about 1.1 ms more per sample.",
-        "The fast PNG path, now a webdataset `Decoder` handler, inflates with ISA-L instead of zlib (42 instead",
-        "of 101 us of CPU per 224^2 frame), about 0.5 ms less per training sample (8 frames decoded) and 2 ms",
-        "less per evaluation sample (36): not enough to bring the training loader to the old reader's rate.",
     ]
 
 

@@ -224,13 +224,15 @@ def test_damaged_tar_header_is_named(tmp_path: Path) -> None:
     data = bytearray(shard.read_bytes())
     data[1536 + 3] ^= 0xFF  # the second member's name (its header follows 512 + 1024 bytes): checksum mismatch
     shard.write_bytes(bytes(data))
-    # tarfile ends a stream at a bad header after the first: the manifest's count names the shard
-    with pytest.raises(ShardError, match=r"altered shard .*train-000000.tar: 1 samples, the manifest says 2"):
+    # tarfile's stream mode would end the archive quietly at a bad header after the first
+    # (only the manifest's count would catch it); the reader names the damaged header
+    with pytest.raises(ShardError, match=r"unreadable shard .*train-000000.tar: bad checksum in the member "
+                                         r"header at byte 1536"):
         list(iter_shard_samples(str(shard), expected=2))
     first = data[:512]
-    first[0] ^= 0xFF  # a bad first header: tarfile's own error
+    first[0] ^= 0xFF  # a bad first header
     shard.write_bytes(bytes(first) + bytes(data[512:]))
-    with pytest.raises(ShardError, match=r"unreadable shard .*train-000000.tar"):
+    with pytest.raises(ShardError, match=r"unreadable shard .*train-000000.tar: bad checksum .* at byte 0"):
         list(iter_shard_samples(str(shard), expected=2))
 
 

@@ -6,8 +6,10 @@ URL, an ``http(s)://`` URL or a ``pipe:`` command, each either a base (``NAME.ta
 (``https://host/shards/train-{000000..000099}.tar``, the manifest beside them). A local shard is
 opened as a file, HTTP goes through ``curl`` with bounded timeouts (a stalled or dead server is an
 error naming the URL, never a hang), anything else through webdataset's ``gopen``; each is read by
-webdataset's tar stages (``tar_file_expander`` -> ``group_by_keys``); members are decoded by a
-webdataset ``Decoder`` whose PNG handler is the project's fast path.
+webdataset's ``group_by_keys`` stage over the members :mod:`cadrecon.data.tar_stream` parses
+from the tar headers (webdataset's own ``tarfile``-based stage costs 30 us per member, a
+millisecond per 41-member sample); members are decoded by a webdataset ``Decoder`` whose PNG
+handler is the project's fast path.
 
 Kept exact, on top of the library:
 
@@ -57,6 +59,7 @@ from webdataset.gopen import Pipe, gopen, set_options
 from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, MAX_TOTAL_LEN, N_COMMANDS, PAD_VAL, ROW_WIDTH
 from cadrecon.data.batch import ModelSample
 from cadrecon.data.build import file_sha256
+from cadrecon.data.tar_stream import tar_members
 
 log = logging.getLogger(__name__)
 
@@ -360,15 +363,15 @@ class ShardFlags:
 # ---------------------------------------------------------------------------- one shard
 def iter_shard_samples(url: str, expected: int | None = None,
                        remote: RemoteOptions = RemoteOptions()) -> Iterator[dict[str, Any]]:
-    """The raw samples (``{"__key__", "__url__", member suffix: bytes}``) of one shard, read by
-    webdataset's tar stages; raises ShardError naming the shard when it cannot be opened or
-    read, when a sample's members are not contiguous or one appears twice, or when the sample
-    count is not ``expected``."""
+    """The raw samples (``{"__key__", "__url__", member suffix: bytes}``) of one shard, grouped
+    by webdataset's ``group_by_keys`` from :func:`~cadrecon.data.tar_stream.tar_members`; raises
+    ShardError naming the shard when it cannot be opened or read, when a sample's members are
+    not contiguous or one appears twice, or when the sample count is not ``expected``."""
     try:
         stream = open_url(url, remote)
     except (OSError, ValueError) as error:  # ValueError: a scheme or mode gopen refuses
         raise ShardError(f"cannot open shard {url}: {error}") from error
-    files = tariterators.tar_file_expander([{"url": url, "stream": stream}], eof_value=None)
+    files = tar_members(stream, url)
     seen: set[str] = set()
     count = 0
     try:
