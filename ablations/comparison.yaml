@@ -14,8 +14,11 @@ base:
 table:
   title: Comparison of different methods on CAD reconstruction
   paper_label: tab:cad_results
-  columns: [acc_cmd, acc_param, cd_mean, invalid_ratio]
-  note: Hunyuan3d, TripoSR and One-2-3-45 are other systems (mesh output has no program, so only a CD); their rows quote the paper.
+  # the paper's four columns, then the median CD and the cadrille protocol's IoU / unit-cube CD /
+  # IR, which the paper does not report (so no paper numbers there)
+  columns: [acc_cmd, acc_param, cd_mean, invalid_ratio, cd_median, cadrille_iou_mean, cadrille_cd_median,
+            cadrille_invalid_ratio]
+  note: Hunyuan3d, TripoSR and One-2-3-45 are other systems (mesh output has no program, so only a CD); their rows quote the paper. The cadrille columns are that protocol's (IoU, 8192-point unit-cube Chamfer), which the paper does not report.
   rows:
     - section: Image-based Methods
     - label: DeepCAD*

@@ -53,6 +53,9 @@ model:
   lr: 0.001
   constrained_decoding: true
   eval_geometry: true
+  # DeepCAD's CD / invalid ratio (the paper's tables) and cadrille's IoU / unit-cube CD / IR (the
+  # protocol of cadrille, CAD-Recode and the other current peers), so a run can be quoted in both
+  protocols: [deepcad, cadrille]
   eval_workers: 8
 data:
   root: data/shards
