@@ -99,6 +99,7 @@ def test_missing_gt_cloud_counts_invalid(deepcad_fixtures: Path, pc_cad: Path) -
 
 def test_gt_cloud_path_is_deepcads_layout() -> None:
     assert gt_cloud_path("/data/pc_cad", "00120345") == Path("/data/pc_cad/0012/00120345.ply")
+    assert gt_cloud_path("/data/pc_cad", "00120345_2") == Path("/data/pc_cad/0012/00120345.ply")  # DeepCAD's [:8]
     # a synthetic id (bucket_number, as the result writer names it) keeps all its characters:
     # DeepCAD's first-8 rule would send a whole bucket to one file
     assert gt_cloud_path("/data/pc_cad", "0000_00000011") == Path("/data/pc_cad/0000/0000_00000011.ply")

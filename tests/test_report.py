@@ -20,7 +20,8 @@ from cadrecon.io import write_json_atomic
 from cadrecon.sweep.ablation import load_ablation
 from cadrecon.sweep.records import rebuild_summary
 
-METRICS = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio")
+METRICS = ("acc_cmd", "acc_param", "cd_mean", "cd_median", "invalid_ratio", "cadrille_iou_mean", "cadrille_cd_median",
+           "cadrille_invalid_ratio")
 
 
 def _fake_sweep(out: Path, tables=("views", "comparison")) -> dict[str, dict]:

@@ -40,12 +40,14 @@ class ResultFolderError(ValueError):
 
 
 def gt_cloud_path(pc_root: PathLike, shape_id: str) -> Path:
-    """DeepCAD's GT location: ``pc_root/<id[:4]>/<id>.ply`` (``evaluate_ae_cd.py``).
+    """DeepCAD's GT location: ``pc_root/<id[:4]>/<id[:8]>.ply`` (``evaluate_ae_cd.py``).
 
-    DeepCAD's script takes the first 8 characters of the file name as the id, which is the
-    whole of a DeepCAD id; a longer id (cadrecon's synthetic ``BBBB_NNNNNNNN``) is kept whole,
-    since its first 8 characters would name one point cloud for a whole bucket."""
-    return Path(pc_root) / shape_id[:4] / f"{shape_id}.ply"
+    DeepCAD's script takes the first 8 characters of the file name as the id (a DeepCAD id is 8
+    digits; what follows, e.g. a sample number, names one of several results of the same shape).
+    An id that does not start with 8 digits (cadrecon's synthetic ``BBBB_NNNNNNNN``) is kept
+    whole: its first 8 characters would name one point cloud for a whole bucket."""
+    data_id = shape_id[:8] if shape_id[:8].isdigit() and len(shape_id[:8]) == 8 else shape_id
+    return Path(pc_root) / data_id[:4] / f"{data_id}.ply"
 
 
 def read_result_folder(results: PathLike) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
