@@ -117,3 +117,25 @@ def test_a_damaged_pax_record_is_refused() -> None:
         damaged[:512] = header
         with pytest.raises(TarStreamError):
             list(tar_members(io.BytesIO(bytes(damaged)), "u"))
+
+
+class _Trickle(io.RawIOBase):
+    """A raw stream that returns at most 7 bytes per read, as a pipe or socket may."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data, self.position = data, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def read(self, size: int = -1) -> bytes:
+        size = 7 if size < 0 else min(size, 7)
+        chunk = self.data[self.position:self.position + size]
+        self.position += len(chunk)
+        return chunk
+
+
+def test_short_reads_of_a_raw_stream_are_completed() -> None:
+    archive = _archive(tarfile.PAX_FORMAT)
+    whole = [(m["fname"], m["data"]) for m in tar_members(io.BytesIO(archive), "u")]
+    assert [(m["fname"], m["data"]) for m in tar_members(_Trickle(archive), "u")] == whole

@@ -48,8 +48,25 @@ def _pax_size(value: str, offset: int) -> int:
     return int(value)
 
 
-def _read_exact(stream: BinaryIO, size: int, what: str, offset: int) -> bytes:
+def _read(stream: BinaryIO, size: int) -> bytes:
+    """Up to ``size`` bytes, fewer only at the end of the stream: a buffered file returns them in
+    one call, a raw pipe or socket may need several."""
     data = stream.read(size)
+    if len(data) == size or not data:
+        return data
+    parts = [data]
+    missing = size - len(data)
+    while missing:
+        more = stream.read(missing)
+        if not more:
+            break
+        parts.append(more)
+        missing -= len(more)
+    return b"".join(parts)
+
+
+def _read_exact(stream: BinaryIO, size: int, what: str, offset: int) -> bytes:
+    data = _read(stream, size)
     if len(data) < size:
         raise TarStreamError(f"{what} at byte {offset} is cut short ({len(data)} of {size} bytes)")
     return data
@@ -81,7 +98,7 @@ def tar_members(stream: BinaryIO, url: str) -> Iterator[dict[str, Any]]:
     offset = 0
     extended: dict[str, str] = {}  # pax / GNU records for the next member
     while True:
-        header = stream.read(TAR_BLOCK)
+        header = _read(stream, TAR_BLOCK)
         if not header or header == _END_OF_ARCHIVE:
             return
         if len(header) < TAR_BLOCK:
