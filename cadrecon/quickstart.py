@@ -39,6 +39,11 @@ def _step(index: int, total: int, text: str) -> None:
     print(f"\n[{index}/{total}] {text}", file=sys.stderr, flush=True)
 
 
+def _unprefixed(tested: dict[str, float]) -> dict[str, float | None]:
+    """``trainer.test``'s ``{"test/key": value}`` as the keys of metrics.json (NaN -> null)."""
+    return {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in tested.items()}
+
+
 def split_samples(shards: Path, split: str, frames: list[int] | None = ()) -> Iterator[Any]:
     """Every sample of ``split`` in shard order, decoding only ``frames`` (None: all of them)."""
     from cadrecon.data.reading import decode_sample, iter_split_samples
@@ -127,7 +132,7 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
                          plugins=[WeightsOnlyCheckpointIO()])
     tested = trainer.test(cli.model, datamodule=datamodule, ckpt_path=checkpoint, verbose=False)[0]
     retrieved, _ = score_retrieval(retrieval, datamodule.test_dataloader(), workers, seed, PROTOCOLS)
-    return {"model": {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in tested.items()},
+    return {"model": _unprefixed(tested),
             "baseline": score_constant_program(shards, program, workers, seed),
             "retrieval": retrieved}
 
@@ -174,7 +179,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     chosen = checkpoints.best_model_path or checkpoints.last_model_path
     _step(3, 5, f"testing {Path(chosen).name} on the test split (8 views chosen by GAD)")
     tested = cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=chosen)[0]
-    model_metrics = {k.split("/", 1)[-1]: finite_or_none(float(v)) for k, v in tested.items()}
+    model_metrics = _unprefixed(tested)
 
     _step(4, 5, "scoring the baselines: the most common training program, and retrieval by the views")
     from cadrecon.eval.retrieval import ViewRetrieval, score_retrieval

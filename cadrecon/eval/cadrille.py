@@ -7,7 +7,6 @@ exactly as predictions are, for data that has no cadrille test meshes.
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -38,11 +37,11 @@ def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: int | N
     ``invalid_shapes`` and ``iou_undefined`` (id -> reason), ``decoding``, ``n_points``, ``seed``.
     A missing or unreadable GT mesh makes its shape invalid, with the file named in the reason.
     """
-    import torch
     from tqdm import tqdm
 
     from cadrecon.metrics.cadrille import N_POINTS_CADRILLE, score_cadrille
     from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, VolumetricIoU
+    from cadrecon.metrics.suite import chamfer_values, invalid_flags, iou_values
 
     n_points = N_POINTS_CADRILLE if n_points is None else n_points
     gt_root = Path(gt_mesh)
@@ -56,9 +55,9 @@ def evaluate_cadrille(results: PathLike, gt_mesh: PathLike, *, n_points: int | N
     scores = score_cadrille(ids, out_vecs, [str(gt_mesh_path(gt_root, i)) for i in ids], n_points=n_points,
                             seed=seed, workers=workers, timeout_s=timeout_s, progress=bar, strict=strict)
     chamfer, invalid, iou = ChamferDistance(), InvalidRate(), VolumetricIoU()
-    chamfer.update(torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64))
-    invalid.update(torch.tensor([s.invalid for s in scores], dtype=torch.bool))
-    iou.update(torch.tensor([math.nan if s.iou is None else s.iou for s in scores], dtype=torch.float64))
+    chamfer.update(chamfer_values(scores))
+    invalid.update(invalid_flags(scores))
+    iou.update(iou_values(scores))
     summary, iou_summary = chamfer.compute(), iou.compute()
     return {
         "results": str(results), "gt_mesh": str(gt_root), "protocol": "cadrille", "n": len(ids),

@@ -104,12 +104,12 @@ def _accuracy(out_vecs: list[np.ndarray], gt_vecs: list[np.ndarray]) -> Report:
 
 def _reconstruction(ids: list[str], out_vecs: list[np.ndarray], pc_root: Path, *, n_points: int, seed: int,
                     workers: int, timeout_s: float, progress: bool, strict: bool) -> Report:
-    import torch
     from tqdm import tqdm
 
     from cadrecon.cad.pointcloud import read_point_cloud
     from cadrecon.metrics.geometry import ChamferDistance, InvalidRate
     from cadrecon.metrics.reconstruction import score_reconstructions
+    from cadrecon.metrics.suite import chamfer_values, invalid_flags
 
     if not pc_root.is_dir():
         raise ResultFolderError(f"GT point-cloud root {pc_root} is not a folder")
@@ -130,8 +130,8 @@ def _reconstruction(ids: list[str], out_vecs: list[np.ndarray], pc_root: Path, *
     scores = score_reconstructions(ids, out_vecs, clouds, n_points=n_points, seed=seed, workers=workers,
                                    timeout_s=timeout_s, progress=bar, strict=strict)
     chamfer, invalid = ChamferDistance(), InvalidRate()
-    chamfer.update(torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64))
-    invalid.update(torch.tensor([s.invalid for s in scores], dtype=torch.bool))
+    chamfer.update(chamfer_values(scores))
+    invalid.update(invalid_flags(scores))
     summary = chamfer.compute()
     return {
         "cd_mean": finite_or_none(summary["mean"].item()),

@@ -24,7 +24,6 @@ distances as they are computed (squared distances, no x10^3), parameters in mill
 from __future__ import annotations
 
 import io
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,14 +42,12 @@ class ColumnSpec:
     label: str
     is_metric: bool
     decimals: int = 4
-    scale: float = 1.0
 
     def format(self, value: float | str | None) -> str:
-        if value is None or (isinstance(value, float) and math.isnan(value)):
-            return "–"
+        """A metric column's cell in the paper's style (:mod:`cadrecon.metrics.keys`)."""
         if isinstance(value, str):
             return value
-        return f"{value * self.scale:.{self.decimals}f}"
+        return METRIC_KEYS[self.key].format(value, "paper", self.decimals)
 
 
 @dataclass(frozen=True)
@@ -164,7 +161,7 @@ def _column(entry: Any, fail) -> ColumnSpec:
     decimals = entry.get("decimals", metric.decimals("paper"))
     if not isinstance(decimals, int) or decimals < 0:
         raise fail(f"decimals of {key!r} must be a non-negative integer, got {decimals!r}")
-    return ColumnSpec(key, metric.header("paper"), is_metric=True, decimals=decimals, scale=metric.scale("paper"))
+    return ColumnSpec(key, metric.header("paper"), is_metric=True, decimals=decimals)
 
 
 def _rows(entries: Any, columns: Sequence[ColumnSpec], fail) -> list[RowSpec]:

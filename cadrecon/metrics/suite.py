@@ -40,8 +40,6 @@ from cadrecon.metrics.accuracy import (
 from cadrecon.metrics.geometry import ChamferDistance, InvalidRate, VolumetricIoU
 from cadrecon.registry import Registry
 
-PROTOCOLS = ("deepcad", "cadrille")
-
 
 @dataclass(frozen=True)
 class Member:
@@ -62,15 +60,19 @@ class Member:
         return self.make()
 
 
-def _chamfers(scores: list) -> Tensor:
+# Per-shape scores (ShapeScore, CadrilleScore) -> the update inputs of the geometric metrics.
+def chamfer_values(scores: Sequence) -> Tensor:
+    """(n_valid,) float64: the Chamfer distances of the shapes that are not invalid."""
     return torch.tensor([s.chamfer for s in scores if not s.invalid], dtype=torch.float64)
 
 
-def _invalid_flags(scores: list) -> Tensor:
-    return torch.tensor([s.invalid for s in scores])
+def invalid_flags(scores: Sequence) -> Tensor:
+    """(n,) bool."""
+    return torch.tensor([s.invalid for s in scores], dtype=torch.bool)
 
 
-def _ious(scores: list) -> Tensor:
+def iou_values(scores: Sequence) -> Tensor:
+    """(n,) float64, NaN where a shape has no IoU."""
     return torch.tensor([math.nan if s.iou is None else s.iou for s in scores], dtype=torch.float64)
 
 
@@ -87,14 +89,14 @@ METRICS.register("primitives")(Member(PrimitiveAccuracy, {
     "Ext-Trans": "acc_ext_trans", "Ext-Extent": "acc_ext_extent"}))
 METRICS.register("chamfer")(Member(ChamferDistance, {
     "mean": "cd_mean", "trimmed_mean": "cd_trimmed_mean", "median": "cd_median",
-    "median_ci_low": "cd_median_ci_low", "median_ci_high": "cd_median_ci_high"}, "deepcad", _chamfers))
-METRICS.register("invalid")(Member(InvalidRate, {None: "invalid_ratio"}, "deepcad", _invalid_flags))
+    "median_ci_low": "cd_median_ci_low", "median_ci_high": "cd_median_ci_high"}, "deepcad", chamfer_values))
+METRICS.register("invalid")(Member(InvalidRate, {None: "invalid_ratio"}, "deepcad", invalid_flags))
 METRICS.register("cadrille_iou")(Member(VolumetricIoU, {
-    "mean": "cadrille_iou_mean", "invalid_ratio": "cadrille_iou_invalid_ratio"}, "cadrille", _ious))
+    "mean": "cadrille_iou_mean", "invalid_ratio": "cadrille_iou_invalid_ratio"}, "cadrille", iou_values))
 METRICS.register("cadrille_chamfer")(Member(ChamferDistance, {
-    "mean": "cadrille_cd_mean", "median": "cadrille_cd_median"}, "cadrille", _chamfers))
+    "mean": "cadrille_cd_mean", "median": "cadrille_cd_median"}, "cadrille", chamfer_values))
 METRICS.register("cadrille_invalid")(Member(InvalidRate, {None: "cadrille_invalid_ratio"}, "cadrille",
-                                            _invalid_flags))
+                                            invalid_flags))
 
 
 def _score_deepcad(ids, programs, target, points, seed, pool) -> list:
@@ -115,6 +117,7 @@ def _score_cadrille(ids, programs, target, points, seed, pool) -> list:
 
 # protocol -> (ids, programs, padded GT programs, GT points, seed, pool) -> per-shape scores
 SCORERS: dict[str, Callable[..., list]] = {"deepcad": _score_deepcad, "cadrille": _score_cadrille}
+PROTOCOLS = tuple(SCORERS)
 
 
 class ProgramMetrics(MetricCollection):
@@ -168,11 +171,6 @@ class ProgramMetrics(MetricCollection):
         return out
 
 
-def json_ready(values: Mapping[str, Tensor]) -> dict[str, float | None]:
-    """A computed collection as JSON values (NaN -> null)."""
-    return {k: finite_or_none(float(v)) for k, v in values.items()}
-
-
 def score_predictions(batches: Iterable[tuple[Sequence[np.ndarray], Tensor, Tensor | None, Sequence[str]]], *,
                       workers: int = 2, timeout_s: float = 30.0, seed: int = 0,
                       protocols: Sequence[str] = ("deepcad",)) -> dict[str, float | None]:
@@ -185,4 +183,4 @@ def score_predictions(batches: Iterable[tuple[Sequence[np.ndarray], Tensor, Tens
     with WorkerPool(workers=workers, timeout_s=timeout_s) as pool:
         for programs, target, points, ids in batches:
             metrics.update(programs, target, points=points, ids=ids, pool=pool)
-    return json_ready(metrics.compute())
+    return {k: finite_or_none(float(v)) for k, v in metrics.compute().items()}
