@@ -78,7 +78,7 @@ def predict_gallery(config: str | Path, checkpoint: str | Path, n_items: int) ->
 
     from cadrecon.data.datamodule import ShardDataModule
     from cadrecon.models.checkpoint_io import WeightsOnlyCheckpointIO
-    from cadrecon.models.module import CadReconModule
+    from cadrecon.models.loading import build_model
 
     class KeepBatches(Callback):
         def __init__(self) -> None:
@@ -89,8 +89,7 @@ def predict_gallery(config: str | Path, checkpoint: str | Path, n_items: int) ->
             self.batches.append((cpu, outputs))
 
     sections = _run_sections(Path(config))
-    # every weight comes from the checkpoint: never fetch the pretrained backbone for this
-    model = CadReconModule(**{**sections["model"], "backbone_checkpoint": None})
+    model = build_model(sections["model"])  # every weight comes from the checkpoint, restored by predict
     data = ShardDataModule(**{**sections["data"], "batch_size": n_items, "num_workers": 0})
     on_gpu = torch.cuda.is_available()
     keep = KeepBatches()

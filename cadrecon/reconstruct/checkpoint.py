@@ -1,11 +1,10 @@
 """A Lightning checkpoint of ``cadrecon fit`` -> the model, ready to predict, and its data settings.
 
-What is read (``torch.load(weights_only=True)``: tensors and plain containers only):
+The model is rebuilt and loaded by :func:`cadrecon.models.loading.load_run` (``torch.load(weights_only=True)``,
+its ``hyper_parameters`` rebuilding :class:`~cadrecon.models.module.CadReconModule` without the
+backbone checkpoint, its ``state_dict`` loaded strictly), with ``constrained_decoding`` forced on.
+Beside it this module reads
 
-* ``hyper_parameters``: the arguments of :class:`~cadrecon.models.module.CadReconModule`, which is
-  rebuilt from them (``backbone_checkpoint`` dropped: the weights are in the checkpoint, and no
-  hub download happens; ``constrained_decoding`` forced on);
-* ``state_dict``: loaded strictly, so a checkpoint of another architecture fails here, naming keys;
 * ``datamodule_hyper_parameters`` (when the run had a DataModule): the view size, the number of
   evaluation views, the selection policy's arguments and whether cameras were given in training.
   Without it the view size is the backbone's ``img_size``.
@@ -13,8 +12,6 @@ What is read (``torch.load(weights_only=True)``: tensors and plain containers on
 
 from __future__ import annotations
 
-import inspect
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,9 +20,9 @@ from cadrecon.reconstruct.errors import ReconstructError
 
 PATCH_SIZE = 14
 DEFAULT_EVAL_VIEWS = 8  # the paper's test setting, for checkpoints without data settings
-# Set whatever the checkpoint says: the weights come with it, and reconstruction always decodes
-# with the grammar.
-OVERRIDES = {"backbone_checkpoint": None, "constrained_decoding": True}
+# Set whatever the checkpoint says: reconstruction always decodes with the grammar (and, as every
+# rebuild, never reads a backbone checkpoint: cadrecon.models.loading).
+OVERRIDES = {"constrained_decoding": True}
 
 
 @dataclass
@@ -58,44 +55,6 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def _read(path: Path) -> dict[str, Any]:
-    import torch
-
-    if not path.exists():
-        raise ReconstructError(f"checkpoint {path}: no such file")
-    if not path.is_file():
-        raise ReconstructError(f"checkpoint {path}: not a file")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch.load raises anything from KeyError to EOFError on non-checkpoints
-        refused = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
-        if refused:
-            raise ReconstructError(f"checkpoint {path}: holds a {refused.group(1)} object, which "
-                                   f"torch.load(weights_only=True) refuses; only tensors and plain containers "
-                                   f"are accepted") from exc
-        raise ReconstructError(f"checkpoint {path}: not a PyTorch checkpoint ({type(exc).__name__})") from exc
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
-        found = [str(k) for k in checkpoint][:6] if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ReconstructError(f"checkpoint {path}: not a Lightning checkpoint (no 'state_dict'; found {found})")
-    if not isinstance(checkpoint.get("hyper_parameters"), dict):
-        raise ReconstructError(f"checkpoint {path}: lacks the model's 'hyper_parameters' (saved without "
-                               f"save_hyperparameters?), so the model cannot be rebuilt")
-    return checkpoint
-
-
-def _module_arguments(path: Path, hyper_parameters: dict[str, Any]) -> dict[str, Any]:
-    from cadrecon.models.module import CadReconModule
-
-    accepted = set(inspect.signature(CadReconModule.__init__).parameters) - {"self"}
-    # Lightning adds private keys (``_instantiator``, ``_class_path``) beside the arguments.
-    arguments = {k: v for k, v in hyper_parameters.items() if not k.startswith("_")}
-    unknown = sorted(set(arguments) - accepted)
-    if unknown:
-        raise ReconstructError(f"checkpoint {path}: hyper_parameters {unknown} are not arguments of "
-                               f"CadReconModule (a checkpoint of another model?)")
-    return {**arguments, **OVERRIDES}
-
-
 def _image_size(path: Path, hyper_parameters: dict[str, Any], data: dict[str, Any]) -> int:
     size = data.get("image_size")
     if size is None:
@@ -110,36 +69,18 @@ def _image_size(path: Path, hyper_parameters: dict[str, Any], data: dict[str, An
 
 def load_model(path: str, device: str = "auto") -> LoadedModel:
     """Rebuild and load the model of a ``cadrecon fit`` checkpoint (module doc)."""
-    import torch
+    from cadrecon.models.loading import RunLoadError, load_run
 
-    from cadrecon.models.module import CadReconModule
-
-    location = Path(path)
-    checkpoint = _read(location)
-    hyper_parameters = checkpoint["hyper_parameters"]
-    data = checkpoint.get("datamodule_hyper_parameters") or {}
-    arguments = _module_arguments(location, hyper_parameters)
-    image_size = _image_size(location, hyper_parameters, data)
-    device = resolve_device(device)
+    device = resolve_device(device)  # an option's value first: nothing is built for a wrong one
     try:
-        module = CadReconModule(**arguments)
-    except (TypeError, ValueError, KeyError) as exc:
-        raise ReconstructError(f"checkpoint {path}: its hyper_parameters do not build the model ({exc})") from exc
-    state = checkpoint["state_dict"]
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise ReconstructError(f"checkpoint {path}: 'state_dict' is not a mapping of names to tensors")
-    expected = module.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    reshaped = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
-    if missing or unexpected or reshaped:
-        parts = [f"{len(names)} {what} (first: {names[0]})" for what, names in
-                 (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped)) if names]
-        raise ReconstructError(f"checkpoint {path}: state_dict does not match the model its hyper_parameters "
-                               f"describe: {'; '.join(parts)} keys")
-    module.load_state_dict(state, strict=True)
+        run = load_run(path, **OVERRIDES)
+    except RunLoadError as exc:
+        raise ReconstructError(str(exc)) from exc
+    image_size = _image_size(Path(path), run.hyper_parameters, run.data)
+    module = run.module
     module.eval().to(device)
 
+    data = run.data
     eval_views = data.get("eval_views", DEFAULT_EVAL_VIEWS)
     if isinstance(eval_views, bool) or not isinstance(eval_views, int) or eval_views < 1:
         raise ReconstructError(f"checkpoint {path}: eval_views {eval_views!r} is not a positive integer")
@@ -147,4 +88,4 @@ def load_model(path: str, device: str = "auto") -> LoadedModel:
     selection_kwargs = dict(data.get("selection_kwargs") or {}) if selection == "gad" else {}
     return LoadedModel(module=module, path=str(path), device=device, image_size=image_size, eval_views=eval_views,
                        selection_kwargs=selection_kwargs, trained_with_cameras=bool(data.get("use_cameras", True)),
-                       global_step=checkpoint.get("global_step"))
+                       global_step=run.global_step)

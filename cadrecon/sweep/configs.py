@@ -105,10 +105,9 @@ def parameter_counts(config: Mapping[str, Any]) -> dict[str, int]:
     import torch
 
     from cadrecon.models.finetune import parameter_counts as count
-    from cadrecon.models.module import CadReconModule
+    from cadrecon.models.loading import build_model
 
-    model_args = {**config["model"], "backbone_checkpoint": None}
     with torch.device("meta"):
-        model = CadReconModule(**model_args)
+        model = build_model(config["model"])
     counts = count(model)
     return {"params_trainable": counts["trainable"], "params_total": counts["total"]}
