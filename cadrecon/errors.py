@@ -25,7 +25,7 @@ EXIT_OK, EXIT_NOTHING_SUCCEEDED, EXIT_USAGE = 0, 1, 2
 # module imports none of them: an error of a module that was never imported cannot occur.
 _STAGE_USAGE_ERRORS: tuple[tuple[str, str], ...] = (
     ("cadrecon.data.build", "BuildError"),
-    ("cadrecon.data.reading", "ShardError"),
+    ("cadrecon.data.remote", "ShardError"),
     ("cadrecon.models.backbones.checkpoint", "CheckpointError"),
 )
 

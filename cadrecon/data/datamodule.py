@@ -193,8 +193,8 @@ class ShardDataModule(pl.LightningDataModule):
         lenient: skip (and count, see :meth:`skipped_shards`) damaged shards instead of failing.
         verify_checksums: check each local shard's SHA-256 against the manifest the first
             time it is opened (off: skip that read of the whole file).
-        remote_timeout: seconds after which an HTTP connection, or a transfer that moves nothing,
-            is an error naming the URL.
+        remote_timeout: seconds after which an HTTP connection, or a transfer (HTTP or a ``pipe:``
+            command's output) that moves nothing, is an error naming the URL or command.
         remote_retries: retries of a failed HTTP request (timeouts, 5xx) before any byte arrived.
     """
 

@@ -43,22 +43,29 @@ import multiprocessing
 import os
 import re
 import struct
-import subprocess
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
-from urllib.request import url2pathname
 
 import numpy as np
 from isal import isal_zlib
 from webdataset import autodecode, tariterators
-from webdataset.gopen import Pipe, gopen, set_options
 
 from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, MAX_TOTAL_LEN, N_COMMANDS, PAD_VAL, ROW_WIDTH
 from cadrecon.data.batch import ModelSample
 from cadrecon.data.build import file_sha256
+from cadrecon.data.remote import (  # noqa: F401 - re-exported: the reader's errors and options
+    CURL_FAILURES,
+    PipeStalled,
+    RemoteOptions,
+    ShardError,
+    _close,
+    _local_path,
+    _stream_failure,
+    open_url,
+    read_url,
+)
 from cadrecon.data.tar_stream import tar_members
 
 log = logging.getLogger(__name__)
@@ -68,10 +75,6 @@ ARRAY_MEMBERS = ("cad.npy", "intrinsics.npy", "extrinsics.npy", "points.npy")
 DEPTH_SUFFIX = ".depth.png"
 # Shard names are pasted into URLs and ``pipe:`` shell commands: nothing but these characters.
 SHARD_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
-
-
-class ShardError(RuntimeError):
-    """A shard that cannot be read; the message names the shard (and the sample)."""
 
 
 @dataclass(frozen=True)
@@ -106,91 +109,6 @@ def current_reader_slot(rank: int = 0, world: int = 1) -> ReaderSlot:
 
 
 # ------------------------------------------------------------------------------ opening
-@dataclass(frozen=True)
-class RemoteOptions:
-    """How remote shards are fetched: curl gives up on a connection after ``timeout_s`` and on
-    a transfer that moves no byte for ``timeout_s``; ``retries`` retries transient failures
-    (timeouts, HTTP 5xx) before any byte arrived."""
-
-    timeout_s: float = 30.0
-    retries: int = 2
-
-
-# curl's exit codes a user meets, in words
-CURL_FAILURES = {6: "host not found", 7: "connection refused", 18: "transfer cut short", 22: "HTTP error",
-                 28: "timed out", 52: "empty reply from the server", 56: "connection lost"}
-
-
-def open_url(url: str, remote: RemoteOptions = RemoteOptions()) -> Any:
-    """A readable binary stream of ``url``: a local path or ``file:`` URL, ``pipe:`` command,
-    ``http(s)://`` (curl with bounded timeouts) or any other scheme webdataset's gopen knows."""
-    if re.match(r"(?i)https?://", url):
-        command = ["curl", "--fail", "--silent", "--show-error", "--location",
-                   "--connect-timeout", f"{remote.timeout_s:g}", "--speed-limit", "1",
-                   "--speed-time", f"{max(1, round(remote.timeout_s))}", "--retry", str(remote.retries),
-                   "--retry-delay", "1", "--", url]
-        # 141/23: curl stopped by a reader that closed the stream early (a finished epoch)
-        return Pipe(command, mode="rb", bufsize=1 << 16, timeout=remote.timeout_s,
-                              ignore_status=[141, 23], stderr=subprocess.PIPE)
-    local = _local_path(url)
-    if local is not None:  # a file, whatever webdataset's security setting says of URLs
-        return open(local, "rb")
-    stream = gopen(url, "rb")
-    set_options(stream, timeout=remote.timeout_s)
-    return stream
-
-
-def _close(stream: Any) -> None:
-    """Close ``stream``; a command still running (its output no longer wanted) is stopped."""
-    if isinstance(stream, Pipe):
-        stream.stream.close()
-        if stream.proc.poll() is None:
-            stream.proc.kill()
-        stream.proc.wait()
-    else:
-        stream.close()
-
-
-def _stream_failure(stream: Any, wait_s: float | None = None) -> str | None:
-    """Why a pipe's command failed (its exit status and curl's own message), None if it did not
-    or is still running after ``wait_s`` (default: the stream's timeout)."""
-    if not isinstance(stream, Pipe):
-        return None
-    try:
-        status = stream.proc.wait(stream.timeout if wait_s is None else wait_s)
-    except subprocess.TimeoutExpired:
-        return None if wait_s is not None else f"the command did not end within {stream.timeout:g} s"
-    if status in stream.ignore_status:
-        return None
-    said = ""
-    if stream.proc.stderr is not None:
-        said = stream.proc.stderr.read().decode(errors="replace").strip().splitlines()
-        said = f": {said[-1]}" if said else ""
-    is_curl = isinstance(stream.args[0][0], list) and stream.args[0][0][0] == "curl"
-    what = f"curl exit {status} ({CURL_FAILURES[status]})" if is_curl and status in CURL_FAILURES \
-        else f"the command exited with status {status}"
-    return what + said
-
-
-def read_url(url: str, remote: RemoteOptions = RemoteOptions()) -> bytes:
-    """The whole content of ``url``; raises ShardError naming it."""
-    try:
-        stream = open_url(url, remote)
-    except (OSError, ValueError) as error:  # ValueError: a scheme or mode gopen refuses
-        raise ShardError(f"cannot open {url}: {error}") from error
-    try:
-        data = stream.read()
-    except OSError as error:
-        data, failure = b"", f"{error}"
-    else:
-        failure = None
-    failure = _stream_failure(stream) or failure
-    _close(stream)
-    if failure:
-        raise ShardError(f"cannot read {url}: {failure}")
-    return data
-
-
 # ------------------------------------------------------------------------------ location
 @dataclass(frozen=True)
 class ShardLocation:
@@ -213,15 +131,6 @@ class ShardLocation:
     @property
     def manifest_url(self) -> str:
         return f"{self.prefix}{MANIFEST}{self.suffix}"
-
-
-def _local_path(text: str) -> Path | None:
-    """The local path of a plain path or ``file:`` URL; None for a remote URL or command."""
-    if text.startswith("file:"):
-        return Path(url2pathname(urlparse(text).path))
-    if text.startswith("pipe:") or re.match(r"[A-Za-z][A-Za-z0-9+.-]*://", text):
-        return None
-    return Path(text)
 
 
 def shard_location(root: str | Path) -> ShardLocation:
@@ -389,6 +298,8 @@ def iter_shard_samples(url: str, expected: int | None = None,
             raise ShardError(f"cannot read shard {url}: {failure}")
     except ShardError:
         raise
+    except PipeStalled as error:
+        raise ShardError(f"cannot read shard {url}: {error}") from error
     except Exception as error:  # tarfile, the pipe and group_by_keys raise many types
         failure = _stream_failure(stream, wait_s=2.0)  # a command that ended the stream early says why
         message = failure or (error.args[0] if error.args else type(error).__name__)
@@ -514,6 +425,16 @@ def depth_scale(meta: dict[str, Any], where: str) -> float:
     return float(scale)
 
 
+def _check_same_size(pictures: list[np.ndarray], frames: Sequence[int], suffix: str, where: str) -> None:
+    """Every frame (or depth map) of a sample has the first one's size; ShardError naming the
+    shard, the sample and the first member of another size otherwise."""
+    for index, picture in zip(frames, pictures):
+        if picture.shape[:2] != pictures[0].shape[:2]:
+            (h0, w0), (h, w) = pictures[0].shape[:2], picture.shape[:2]
+            raise ShardError(f"sample {where}: member {index:03d}{suffix} is {w}x{h} pixels, "
+                             f"member {frames[0]:03d}{suffix} {w0}x{h0}: the frames of a sample must have one size")
+
+
 def decode_sample(raw: dict[str, Any], frames: Sequence[int] | None = None, depth: bool = True) -> ModelSample:
     """Decode one raw sample, PNG-decoding only the ``frames`` asked for (all by default), and
     their depth maps when the sample has them (and ``depth``). Every array is checked; raises
@@ -540,6 +461,7 @@ def decode_sample(raw: dict[str, Any], frames: Sequence[int] | None = None, dept
         raise ShardError(f"sample {where}: meta.json is not an object")
     _check_sample_arrays(decoded, n_frames, where)
     images = [decoded[f"{i:03d}.png"] for i in frames]
+    _check_same_size(images, frames, ".png", where)
     images = np.stack(images) if images else np.empty((0, 0, 0, 3), np.uint8)  # (len(frames), H, W, 3)
     depths = None
     if has_depth and depth:
@@ -568,7 +490,9 @@ def decode_depths(raw: dict[str, Any], frames: Sequence[int]) -> np.ndarray | No
         raise ShardError(f"sample {where} lacks member {error.args[0]!r}") from error
     except autodecode.DecodingError as error:
         raise ShardError(f"sample {where} cannot be decoded: member {error.k}: {error.__cause__}") from error
-    return np.stack([decoded[f"{i:03d}{DEPTH_SUFFIX}"] for i in frames]).astype(np.float32) * np.float32(scale)
+    maps = [decoded[f"{i:03d}{DEPTH_SUFFIX}"] for i in frames]
+    _check_same_size(maps, frames, DEPTH_SUFFIX, where)
+    return np.stack(maps).astype(np.float32) * np.float32(scale)
 
 
 # ------------------------------------------------------------------------ whole streams
