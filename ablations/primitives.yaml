@@ -1,6 +1,6 @@
 # Paper Table "primitive recognition and extrusion parameters" (tab:primitive_extrusion_ablation):
 # the same runs as the view-selection-terms table, other metrics (exact-match accuracy per curve
-# type and per extrusion parameter group, DESIGN.md §5). Swept into the same folder as that
+# type and per extrusion parameter group, docs/formats.md §6). Swept into the same folder as that
 # table, it runs nothing new.
 #   cadrecon sweep ablations/primitives.yaml -o runs/ablations
 variants_from: selection_terms.yaml

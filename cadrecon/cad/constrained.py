@@ -9,7 +9,7 @@ position, only the commands and codes that still lead to a complete valid progra
 row budget, so every output passes :func:`grammar_violations`. Where the argmax program is already
 valid it is returned unchanged.
 
-Grammar (``cadlib``'s vector layout, deepcad-format.md §2)::
+Grammar (``cadlib``'s vector layout, docs/deepcad-format.md §2)::
 
     program := sketch_extrude{1..MAX_N_EXT} EOS                 (<= MAX_TOTAL_LEN rows)
     sketch_extrude := loop{1..MAX_N_LOOPS} Ext

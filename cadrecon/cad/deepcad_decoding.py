@@ -7,7 +7,7 @@ DeepCAD's ``evaluation/evaluate_ae_cd.py`` must instead decide "create_CAD faile
 DeepCAD's ``CADSequence.from_vector`` + ``create_CAD`` fail, and build what they build. This
 module repeats their decisions one by one (``cadlib/extrude.py``, ``sketch.py``, ``curves.py``);
 the kernel's ``build_solid(..., lenient=True)`` repeats ``create_CAD``'s. The table of every
-case where the two decoders differ is ``cadrecon/eval/DEEPCAD_DECODING.md``.
+case where the two decoders differ is ``docs/deepcad-decoding.md``.
 
 Decoding raises :class:`~cadrecon.cad.errors.InvalidVector` (a ``CadError``) where DeepCAD's
 decoding raises, and nothing else; any code is otherwise taken at face value (a coordinate of

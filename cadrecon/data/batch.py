@@ -1,6 +1,6 @@
 """From one shard sample to a model batch: view choice, resizing, padding.
 
-A *sample* (one CAD model) is what a shard stores (DESIGN.md §3). A *batch* is a dict of
+A *sample* (one CAD model) is what a shard stores (docs/formats.md §4). A *batch* is a dict of
 tensors; views are padded to the largest view count in the batch and ``view_mask`` marks the
 real ones (training batches draw one view count per batch, so they are never padded):
 
@@ -18,7 +18,7 @@ real ones (training batches draw one view count per batch, so they are never pad
     points      float32 (B, 8096, 3) GT surface samples (the evaluation reference)
     depths      float32 (B, S, H, W) optional: depth along the camera's z axis in the model's
                 units, 0 = background (and padded views); only when every sample of the batch
-                comes from shards with depth maps (``000.depth.png`` ..., DESIGN.md §3)
+                comes from shards with depth maps (``000.depth.png`` ..., docs/formats.md §4)
     id          list[str]
 
 The GT cameras are always in the batch, also when ``has_camera`` is False, so that the camera

@@ -1,4 +1,4 @@
-"""The benchmark builder: models of a source -> WebDataset shards + ``manifest.json`` (DESIGN.md §3).
+"""The benchmark builder: models of a source -> WebDataset shards + ``manifest.json`` (docs/formats.md §4).
 
 Per model, in a worker process: :class:`cadrecon.data.sample_job.SampleJob` (program, solid,
 renders, points and the sample's members, with the :class:`~cadrecon.data.sample_job.BuildSettings`

@@ -1,5 +1,5 @@
 """The per-model work of a data build (:mod:`cadrecon.data.build`): one model of a source -> the
-members of its shard sample (DESIGN.md §3), in a worker process.
+members of its shard sample (docs/formats.md §4), in a worker process.
 
 :class:`SampleJob` runs the program (vector; models beyond DeepCAD's limits are rejected), its
 solid (one or more BRepCheck-valid solids from closed wires, as DeepCAD's data has multi-body

@@ -45,7 +45,7 @@ _ID_PATTERN = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
 
 
 def shard_key(model_id: str) -> str:
-    """The WebDataset key of a model: its id with ``/`` -> ``_`` (DESIGN.md §3)."""
+    """The WebDataset key of a model: its id with ``/`` -> ``_`` (docs/formats.md §4)."""
     return model_id.replace("/", "_")
 
 

@@ -7,7 +7,7 @@
   the invalid ratio as ``evaluation/evaluate_ae_cd.py`` (:mod:`cadrecon.metrics.reconstruction`),
   seeded. A missing GT cloud counts as an invalid shape, as in DeepCAD. Predictions are decoded
   and built as DeepCAD's script does for any codes (:mod:`cadrecon.cad.deepcad_decoding`; how
-  that differs from the strict decoder: ``DEEPCAD_DECODING.md`` beside this file), or with
+  that differs from the strict decoder: ``docs/deepcad-decoding.md``), or with
   ``strict`` by the strict decoder.
 
 ``gt_vec`` is read as ``test.py`` writes it, cut before the GT's EOS; a ``gt_vec`` that holds an

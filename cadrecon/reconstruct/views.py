@@ -1,6 +1,6 @@
 """Frames -> views as the backbone was trained to see them: white background, object centred.
 
-The benchmark renders (DESIGN.md §3) show the part on pure white, the camera looking at its
+The benchmark renders (docs/formats.md §5) show the part on pure white, the camera looking at its
 centre, the principal point at the image centre, the object's image box filling about 3/4 of the
 image side. A user's frame is brought to that form in three steps:
 

@@ -1,6 +1,6 @@
 """Pinhole cameras in numpy: intrinsics from a field of view, look-at extrinsics, projection.
 
-Conventions (DESIGN.md §3): OpenCV axes (x right, y down, z forward); extrinsics are
+Conventions (docs/formats.md §3): OpenCV axes (x right, y down, z forward); extrinsics are
 camera-from-world ``[R|t]`` (3x4); intrinsics are in pixels, and integer pixel coordinates are
 pixel centres, so pixel (u, v) covers [u - 0.5, u + 0.5) x [v - 0.5, v + 0.5). The principal point
 of the cameras made here is (W/2, H/2), the point VGGT's pose decoding assumes.

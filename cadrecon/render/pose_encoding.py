@@ -1,6 +1,6 @@
 """Camera pose algebra and VGGT's ``absT_quaR_FoV`` pose encoding.
 
-Conventions (DESIGN.md §3, vggt-backbone.md §4):
+Conventions (docs/formats.md §3, docs/vggt-checkpoint.md §4):
 
 * extrinsics are OpenCV camera-from-world ``[R|t]`` (x right, y down, z forward), shape (..., 3, 4);
 * intrinsics are pixel ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, shape (..., 3, 3);

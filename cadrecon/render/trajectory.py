@@ -1,4 +1,4 @@
-"""Hand-held orbit trajectories: the 36 posed views of every benchmark sample (DESIGN.md §3).
+"""Hand-held orbit trajectories: the 36 posed views of every benchmark sample (docs/formats.md §5).
 
 A person walking around a part with a phone: the orbit starts at a random azimuth and elevation,
 the azimuth advances around the object once over the sequence with uneven steps, the elevation
