@@ -1,4 +1,10 @@
-"""Shared test fixtures: paths to the reference data beside the project (../shared/fixtures)."""
+"""Shared test fixtures, and the one place that says where the reference data is.
+
+The reference data the tests compare against (made with DeepCAD's and VGGT's own code) and the
+paper are kept beside the repository, not in it (``../shared``). Every test that reads them gets
+their paths from here, and is skipped, saying why, where they are absent (a plain clone), so the
+rest of the suite still runs and passes.
+"""
 
 from __future__ import annotations
 
@@ -7,22 +13,32 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT.parent / "shared" / "fixtures"
+BESIDE = ROOT.parent / "shared"  # the only path outside the repository that a test names
+FIXTURES = BESIDE / "fixtures"
 DEEPCAD = FIXTURES / "deepcad"
 VGGT = FIXTURES / "vggt"
+PAPER = BESIDE / "paper" / "vggt-cad.tex"
+
+
+def _absent(path: Path) -> str:
+    return f"reference data not found: {path} (it sits beside the repository, in ../shared, where it is available)"
+
+
+requires_deepcad = pytest.mark.skipif(not DEEPCAD.is_dir(), reason=_absent(DEEPCAD))
+requires_paper = pytest.mark.skipif(not PAPER.is_file(), reason=_absent(PAPER))
 
 
 @pytest.fixture(scope="session")
 def deepcad_fixtures() -> Path:
     if not DEEPCAD.is_dir():
-        pytest.fail(f"reference fixtures missing: {DEEPCAD} (../shared must sit beside the project)")
+        pytest.skip(_absent(DEEPCAD))
     return DEEPCAD
 
 
 @pytest.fixture(scope="session")
 def vggt_fixtures() -> Path:
     if not VGGT.is_dir():
-        pytest.fail(f"reference fixtures missing: {VGGT} (../shared must sit beside the project)")
+        pytest.skip(_absent(VGGT))
     return VGGT
 
 

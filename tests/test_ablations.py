@@ -9,14 +9,13 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import FIXTURES, ROOT
+from conftest import PAPER, ROOT, requires_paper
 
 from cadrecon.sweep.ablation import AblationError, load_ablation
 from cadrecon.sweep.configs import ConfigResolver, fingerprint, place
 from cadrecon.sweep.plan import plan_sweep
 
 ABLATIONS = sorted((ROOT / "ablations").glob("*.yaml"))
-PAPER = FIXTURES.parent / "paper" / "vggt-cad.tex"
 SCALES = ("paper", "quickstart")
 
 
@@ -49,11 +48,13 @@ def _value(config: dict, dotted: str):
     return config
 
 
+@requires_paper
 def test_one_file_per_results_table_of_the_paper():
     labels = {load_ablation(path).table.paper_label for path in ABLATIONS}
     assert labels == set(_experiment_tables())
 
 
+@requires_paper
 @pytest.mark.parametrize("path", ABLATIONS, ids=lambda p: p.stem)
 def test_paper_numbers_are_the_papers(path):
     """Every number quoted in the file is printed in that table of the paper."""

@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import DEEPCAD
+from conftest import DEEPCAD, requires_deepcad
 
 from cadrecon.cad import constants as C
 from cadrecon.cad.deepcad_io import read_cad_json
@@ -23,7 +23,7 @@ from cadrecon.cad.mesh import sample_surface
 from cadrecon.cad.pointcloud import chamfer_distance, read_point_cloud
 from cadrecon.cad.sequence import CADSequence
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, requires_deepcad]
 
 REFERENCE_IDS = sorted(p.stem for p in (DEEPCAD / "reference" / "vec").glob("*.npy"))
 MAX_CD_GT = 1e-3  # against reference/pc_gt, 8096 points each side

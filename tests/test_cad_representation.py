@@ -8,7 +8,7 @@ import pickle
 
 import numpy as np
 import pytest
-from conftest import DEEPCAD
+from conftest import DEEPCAD, requires_deepcad
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -97,6 +97,7 @@ def geometry_points(geometry) -> np.ndarray:
 # ------------------------------------------------------------------- DeepCAD's vectors
 
 
+@requires_deepcad
 @pytest.mark.parametrize("data_id", REFERENCE_IDS)
 def test_json_vectorizes_to_deepcads_reference_vector(data_id):
     vec, expected = vectorize_id(data_id), reference(data_id)
@@ -105,6 +106,7 @@ def test_json_vectorizes_to_deepcads_reference_vector(data_id):
     np.testing.assert_array_equal(vec, expected)
 
 
+@requires_deepcad
 def test_accept_and_reject_decisions_match_deepcad():
     assert len(REFERENCE_IDS) == 7 and len(ALL_IDS) == 24
     assert sorted(accepted_ids()) == sorted(set(REFERENCE_IDS) | set(HELD_BACK_ROWS))
@@ -123,12 +125,14 @@ def test_accept_and_reject_decisions_match_deepcad():
     assert "00000137" in str(error) and "18 > 6" in error.reason
 
 
+@requires_deepcad
 def test_vector_to_sequence_to_vector_is_the_identity_on_every_fixture():
     vectors = [vectorize_id(i) for i in accepted_ids()] + [reference(i) for i in REFERENCE_IDS]
     for vec in vectors:
         np.testing.assert_array_equal(CADSequence.from_vector(vec).to_vector(), vec)
 
 
+@requires_deepcad
 def test_decoding_never_mutates_its_input_and_accepts_float_vectors():
     vec = reference("00000070")
     frozen = vec.copy()
@@ -144,6 +148,7 @@ def test_decoding_never_mutates_its_input_and_accepts_float_vectors():
     np.testing.assert_array_equal(geometry_points(as_int.to_geometry()), geometry_points(geometry))
 
 
+@requires_deepcad
 def test_json_and_vector_paths_give_the_same_geometry_up_to_quantization():
     for data_id in accepted_ids():
         sequence = read_cad_json(JSON_DIR / f"{data_id}.json").normalized()
@@ -161,6 +166,7 @@ def test_json_and_vector_paths_give_the_same_geometry_up_to_quantization():
         assert np.abs(geometry_points(continuous)).max() <= C.NORM_FACTOR + 1e-5  # Onshape bbox to ~1e-7
 
 
+@requires_deepcad
 def test_normalization_scales_about_the_origin_to_three_quarters():
     raw = CADSequence.from_dict(load("00000061"))
     normalized = raw.normalized()
@@ -178,6 +184,7 @@ def test_normalization_scales_about_the_origin_to_three_quarters():
 # ------------------------------------------------------------------------- DeepCAD's quirks
 
 
+@requires_deepcad
 def test_theta_pi_is_stored_as_255():
     np.testing.assert_array_equal(ext_rows(vectorize_id("00000330"))[2:4, 6:9], [[255, 128, 255], [255, 128, 255]])
 
@@ -200,8 +207,9 @@ def test_arctan_phi_turns_frames_with_negative_x_normals_around(normal, x_axis, 
         np.testing.assert_allclose(y, expected_y, atol=0.03)
 
 
+@requires_deepcad
 def test_negative_x_normal_model_comes_out_rotated_on_both_paths():
-    """deepcad-format.md section 3: sample 00000061 with its sketch normal turned to (-1, 0, 0)."""
+    """docs/deepcad-format.md §3: sample 00000061 with its sketch normal turned to (-1, 0, 0)."""
     data = load("00000061")
     sketch = next(e for e in data["entities"].values() if e["type"] == "Sketch")
     for axis, value in (("z_axis", (-1, 0, 0)), ("x_axis", (0, 1, 0)), ("y_axis", (0, 0, -1))):
@@ -213,6 +221,7 @@ def test_negative_x_normal_model_comes_out_rotated_on_both_paths():
         np.testing.assert_allclose(points.max(0), [0.0375, 0.0, 0.75], atol=0.01)
 
 
+@requires_deepcad
 def test_multi_profile_extrudes_decompose_into_newbody_then_joins():
     operations = {i: ext_rows(vectorize_id(i))[:, -2].tolist() for i in ("00000070", "00000073")}
     assert operations == {"00000070": [C.NEW_BODY, C.JOIN, C.JOIN],  # one NewBody extrude, 3 profiles
@@ -278,6 +287,7 @@ def test_decoded_arcs_carry_deepcads_mid_point():
     np.testing.assert_allclose(arc.mid, center + radius * np.array([np.sqrt(0.5), -np.sqrt(0.5)]))
 
 
+@requires_deepcad
 def test_vector_path_rebuilds_y_and_json_path_keeps_the_json_y_axis():
     data = load("00000061")
     sketch = next(e for e in data["entities"].values() if e["type"] == "Sketch")
@@ -308,6 +318,7 @@ def mutate(data_id: str, change) -> dict:
     return data
 
 
+@requires_deepcad
 @pytest.mark.parametrize("change, error, text", [
     (lambda d: extruded_profile(d)["loops"][0]["profile_curves"][0].update(type="Spline3D"),
      UnsupportedEntity, "Spline3D"),
@@ -339,6 +350,7 @@ def repeat_extrudes(data_id: str, times: int) -> dict:
     return data
 
 
+@requires_deepcad
 @pytest.mark.parametrize("data, limit, value", [
     (repeat_extrudes("00000007", 11), "MAX_N_EXT", 11),
     (repeat_extrudes("00000329", 4), "MAX_TOTAL_LEN", 61),
@@ -349,6 +361,7 @@ def test_programs_beyond_deepcads_limits_are_rejected(data, limit, value):
     assert (info.value.limit, info.value.value, info.value.status) == (limit, value, "rejected")
 
 
+@requires_deepcad
 def test_limits_are_inclusive_at_the_boundary():
     assert len(vectorize_dict(repeat_extrudes("00000007", 10))) == 10 * 3 + 1
     assert len(vectorize_dict(repeat_extrudes("00000329", 3))) == 3 * 15 + 1
@@ -363,6 +376,7 @@ def polygon_loop_json(n_sides: int) -> dict:
         for i in range(n_sides)]}
 
 
+@requires_deepcad
 @pytest.mark.parametrize("n_sides, accepted", [(14, True), (15, False)])
 def test_a_loop_may_have_at_most_14_curves(n_sides, accepted):
     data = load("00000061")
@@ -509,6 +523,7 @@ def test_decoding_canonicalizes_simple_programs_idempotently(seed):
     np.testing.assert_array_equal(CADSequence.from_vector(canonical).to_vector(), canonical)
 
 
+@requires_deepcad
 def test_only_quantized_sequences_have_a_vector():
     with pytest.raises(ValueError, match="quantized"):
         CADSequence.from_dict(load("00000061")).normalized().to_vector()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DEEPCAD, ROOT, requires_deepcad
 from PIL import Image
 from scipy.ndimage import binary_dilation, binary_erosion
 
@@ -26,9 +27,8 @@ from cadrecon.data.build import BuildError, build_shards, merge_manifests
 from cadrecon.data.sample_job import BuildSettings, model_seed
 from cadrecon.data.sources import SOURCES, DeepCADSource, ModelRef, SourceModel, SynthSource, hash_split, shard_key
 
-ROOT = Path(__file__).resolve().parents[1]
-CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
-REFERENCE = ROOT.parent / "shared" / "fixtures" / "deepcad" / "reference"
+CAD_JSON = DEEPCAD / "cad_json"
+REFERENCE = DEEPCAD / "reference"
 BAD_MODELS = {"0000/00000076": "failed", "0000/00000175": "failed", "0000/00000137": "rejected"}
 SETTINGS = BuildSettings(views=6, size=112, shard_size=4, seed=3)
 
@@ -54,20 +54,21 @@ def foreground(png: bytes) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def egl_build(tmp_path_factory) -> Path:
+def egl_build(tmp_path_factory, deepcad_fixtures) -> Path:
     out = tmp_path_factory.mktemp("egl")
     build_shards(DeepCADSource(str(CAD_JSON)), out, SETTINGS, workers=2, progress=False)
     return out
 
 
 @pytest.fixture(scope="module")
-def raycast_build(tmp_path_factory) -> Path:
+def raycast_build(tmp_path_factory, deepcad_fixtures) -> Path:
     out = tmp_path_factory.mktemp("raycast")
     settings = dataclasses.replace(SETTINGS, renderer="raycast")
     build_shards(DeepCADSource(str(CAD_JSON)), out, settings, workers=2, progress=False)
     return out
 
 
+@requires_deepcad
 def test_deepcad_build_manifest(egl_build: Path) -> None:
     manifest = json.loads((egl_build / "manifest.json").read_text())
     models = manifest["models"]
@@ -89,6 +90,7 @@ def test_deepcad_build_manifest(egl_build: Path) -> None:
     assert manifest["build"]["settings"]["views"] == 6
 
 
+@requires_deepcad
 def test_samples_follow_the_shard_schema(egl_build: Path) -> None:
     samples = read_samples(egl_build)
     assert len(samples) == 21
@@ -114,6 +116,7 @@ def test_samples_follow_the_shard_schema(egl_build: Path) -> None:
         assert len(meta["trajectory"]["azimuth_deg"]) == 6
 
 
+@requires_deepcad
 def test_programs_and_points_match_deepcad(egl_build: Path) -> None:
     """cad.npy is json2vec's vector; points.npy samples json2pc's (unquantized) solid."""
     from cadrecon.cad.pointcloud import chamfer_distance, read_point_cloud
@@ -153,6 +156,7 @@ def assert_points_inside_silhouettes(samples: dict[str, dict[str, bytes]], views
         assert fraction >= 0.995, f"{key} view {view}: {fraction:.4f} of the points inside the silhouette"
 
 
+@requires_deepcad
 def test_gt_points_project_inside_every_silhouette(egl_build: Path) -> None:
     assert_points_inside_silhouettes(read_samples(egl_build), SETTINGS.views, SETTINGS.size)
 
@@ -222,6 +226,7 @@ def test_every_source_declares_its_command_line_options(name: str) -> None:
                 build(source=name, out="unused")
 
 
+@requires_deepcad
 def test_command_line_options_are_checked() -> None:
     from cadrecon.data.cli import build
 
@@ -240,6 +245,7 @@ def test_command_line_options_are_checked() -> None:
         build(source="abc", out="unused")
 
 
+@requires_deepcad
 def test_egl_and_raycast_builds_agree(egl_build: Path, raycast_build: Path) -> None:
     """Same samples but the pixels; masks agree but for silhouette-edge ties (llvmpipe snaps
     vertices to 1/256 px, the ray caster does not), so IoU over a model's views >= 0.999."""
@@ -257,6 +263,7 @@ def test_egl_and_raycast_builds_agree(egl_build: Path, raycast_build: Path) -> N
     assert json.loads((raycast_build / "manifest.json").read_text())["renderers"] == {"raycast": 21}
 
 
+@requires_deepcad
 def test_rerun_keeps_finished_shards_and_redoes_damaged_ones(egl_build: Path, tmp_path: Path) -> None:
     out = tmp_path / "copy"
     shutil.copytree(egl_build, out)
@@ -277,12 +284,14 @@ def test_rerun_keeps_finished_shards_and_redoes_damaged_ones(egl_build: Path, tm
     assert not list(out.glob("*.tmp"))
 
 
+@requires_deepcad
 def test_rerun_with_other_settings_is_refused(egl_build: Path) -> None:
     with pytest.raises(BuildError, match="size"):
         build_shards(DeepCADSource(str(CAD_JSON)), egl_build, dataclasses.replace(SETTINGS, size=64),
                      progress=False)
 
 
+@requires_deepcad
 @pytest.mark.slow
 def test_sigkill_midway_then_rerun_equals_a_clean_build(egl_build: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
@@ -320,6 +329,7 @@ def test_sigkill_midway_then_rerun_equals_a_clean_build(egl_build: Path, tmp_pat
     assert read_samples(out) == read_samples(egl_build)
 
 
+@requires_deepcad
 @pytest.mark.slow
 def test_parts_merge_into_the_unparted_build(egl_build: Path, tmp_path: Path) -> None:
     source = DeepCADSource(str(CAD_JSON))
@@ -364,6 +374,7 @@ class FlakySource(DeepCADSource):
         return super().load(ref)
 
 
+@requires_deepcad
 def test_crashing_and_raising_models_are_recorded_and_skipped(tmp_path: Path) -> None:
     manifest = build_shards(FlakySource(str(CAD_JSON)), tmp_path, SETTINGS, workers=2, progress=False)
     assert manifest["models"] == {"in": 3, "written": 1, "rejected": 0, "failed": 2}
@@ -381,6 +392,7 @@ def test_hash_split_is_stable_and_90_5_5() -> None:
     assert hash_split("0000/00000061") == "train"  # fixed forever: a model never changes split
 
 
+@requires_deepcad
 def test_split_file_decides_membership_and_splits(tmp_path: Path) -> None:
     split_file = tmp_path / "split.json"
     split_file.write_text(json.dumps({"train": ["0000/00000007", "0000/99999999"], "validation": ["0000/00000061"],
@@ -393,6 +405,7 @@ def test_split_file_decides_membership_and_splits(tmp_path: Path) -> None:
     assert source.describe()["not_found"] == 1 and source.describe()["unlisted"] == 21
 
 
+@requires_deepcad
 def test_deepcad_source_reads_cad_vec_h5_and_prefers_json(tmp_path: Path) -> None:
     from cadrecon.cad.deepcad_io import write_cad_vec
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import DEEPCAD, ROOT, requires_deepcad
 
 from cadrecon.cad.constants import EOS_IDX, MAX_TOTAL_LEN, N_POINTS_GT
 from cadrecon.data.batch import resize_views
@@ -26,8 +27,7 @@ from cadrecon.data.reading import ShardError
 from cadrecon.data.sample_job import BuildSettings
 from cadrecon.data.sources import DeepCADSource
 
-ROOT = Path(__file__).resolve().parents[1]
-CAD_JSON = ROOT.parent / "shared" / "fixtures" / "deepcad" / "cad_json"
+CAD_JSON = DEEPCAD / "cad_json"
 VIEWS, SIZE = 8, 56
 IDS = sorted(f"0000/{p.stem}" for p in (CAD_JSON / "0000").glob("*.json"))
 # 13 train ids (11 build: 00000076 and 00000137 do not), 6 validation, 5 test; 2 per shard, so
@@ -37,7 +37,7 @@ WRITTEN = {"train": 11, "validation": 5, "test": 5}
 
 
 @pytest.fixture(scope="module")
-def shards(tmp_path_factory) -> Path:
+def shards(tmp_path_factory, deepcad_fixtures) -> Path:
     out = tmp_path_factory.mktemp("shards")
     split_file = out.parent / "split.json"
     split_file.write_text(json.dumps(SPLIT))
@@ -53,6 +53,7 @@ def datamodule(root: Path, **overrides) -> ShardDataModule:
     return ShardDataModule(str(root), **{**options, **overrides})
 
 
+@requires_deepcad
 def test_training_batches_follow_the_contract(shards: Path) -> None:
     dm = datamodule(shards, image_size=28)
     loaded = list(dm.train_dataloader())
@@ -81,6 +82,7 @@ def test_training_batches_follow_the_contract(shards: Path) -> None:
     assert torch.allclose(batches[0]["intrinsics"][..., 1, 1] * 2, stored_focal)
 
 
+@requires_deepcad
 def test_every_frame_count_is_drawn(shards: Path) -> None:
     counts = Counter()
     for epoch in range(8):
@@ -88,6 +90,7 @@ def test_every_frame_count_is_drawn(shards: Path) -> None:
     assert set(counts) == {2, 3, 4, 5}
 
 
+@requires_deepcad
 def test_epochs_draw_other_views_and_orders(shards: Path) -> None:
     loader = datamodule(shards).train_dataloader()
     first = [(b["id"], b["view_index"].tolist()) for b in loader]
@@ -96,6 +99,7 @@ def test_epochs_draw_other_views_and_orders(shards: Path) -> None:
     assert first == [(b["id"], b["view_index"].tolist()) for b in datamodule(shards).train_dataloader()]
 
 
+@requires_deepcad
 @pytest.mark.parametrize("num_workers", [0, 2])
 def test_skip_batches_resumes_exactly(shards: Path, num_workers: int) -> None:
     dm = datamodule(shards)
@@ -111,6 +115,7 @@ def test_skip_batches_resumes_exactly(shards: Path, num_workers: int) -> None:
         assert ids_a == ids_b and views_a == views_b and torch.equal(images_a, images_b)
 
 
+@requires_deepcad
 def test_evaluation_sees_every_sample_once_with_policy_views(shards: Path) -> None:
     from cadrecon.selection import select_views
 
@@ -139,6 +144,7 @@ def test_resize_views_keeps_pixel_centres() -> None:
     np.testing.assert_allclose(K_small[0].numpy(), [[25.0, 0.0, 13.75], [0.0, 25.0, 13.75], [0.0, 0.0, 1.0]])
 
 
+@requires_deepcad
 def test_webdataset_reads_the_shards(shards: Path) -> None:
     import webdataset as wds
 
@@ -172,6 +178,7 @@ class BatchRecorder:
         return Recorder()
 
 
+@requires_deepcad
 @pytest.mark.parametrize("stop_step", [4, 6])  # mid-epoch, and the last batch of the first epoch
 def test_lightning_resume_continues_with_the_next_batch(shards: Path, tmp_path: Path, stop_step: int) -> None:
     import lightning.pytorch as pl
@@ -243,6 +250,7 @@ def damaged_copy(shards: Path, tmp_path: Path) -> Path:
     return out
 
 
+@requires_deepcad
 def test_truncated_shard_is_named_or_skipped_and_counted(shards: Path, tmp_path: Path) -> None:
     root = damaged_copy(shards, tmp_path)
     victim = root / "validation-000000.tar"
@@ -255,6 +263,7 @@ def test_truncated_shard_is_named_or_skipped_and_counted(shards: Path, tmp_path:
     assert dm.skipped_shards()["validation"] == [str(victim)]
 
 
+@requires_deepcad
 def test_shard_cut_at_a_sample_boundary_is_caught_by_its_count(shards: Path, tmp_path: Path) -> None:
     root = damaged_copy(shards, tmp_path)
     victim = root / "test-000000.tar"
@@ -272,6 +281,7 @@ def test_shard_cut_at_a_sample_boundary_is_caught_by_its_count(shards: Path, tmp
         list(datamodule(root).test_dataloader())
 
 
+@requires_deepcad
 def test_damaged_png_names_shard_and_sample(shards: Path, tmp_path: Path) -> None:
     root = damaged_copy(shards, tmp_path)
     victim = root / "test-000000.tar"
@@ -290,6 +300,7 @@ def test_damaged_png_names_shard_and_sample(shards: Path, tmp_path: Path) -> Non
     assert lenient.skipped_shards()["test"] == [str(victim)]
 
 
+@requires_deepcad
 def test_listed_shard_missing_on_disk_is_an_error(shards: Path, tmp_path: Path) -> None:
     root = damaged_copy(shards, tmp_path)
     (root / "test-000001.tar").unlink()
@@ -335,6 +346,7 @@ def free_port() -> str:
         return str(s.getsockname()[1])
 
 
+@requires_deepcad
 @pytest.mark.slow
 @pytest.mark.ddp
 def test_two_process_ddp_is_even_disjoint_and_exact(shards: Path, tmp_path: Path) -> None:

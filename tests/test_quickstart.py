@@ -7,15 +7,17 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import DEEPCAD, requires_deepcad
 
 
+@requires_deepcad
 @pytest.mark.slow
 def test_quickstart_writes_metrics_and_report_then_resumes(tmp_path: Path) -> None:
     from cadrecon.metrics.keys import SUMMARY_KEYS
     from cadrecon.quickstart import quickstart
 
     out = tmp_path / "quickstart"
-    cad_json = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "deepcad" / "cad_json"
+    cad_json = DEEPCAD / "cad_json"
     result = quickstart(str(out), models=40, seed=0, workers=2, max_steps=3, gallery_items=2,
                         deepcad_json=str(cad_json))
     written = json.loads((out / "metrics.json").read_text())
