@@ -351,13 +351,13 @@ def repeat_extrudes(data_id: str, times: int) -> dict:
 
 
 @requires_deepcad
-@pytest.mark.parametrize("data, limit, value", [
-    (repeat_extrudes("00000007", 11), "MAX_N_EXT", 11),
-    (repeat_extrudes("00000329", 4), "MAX_TOTAL_LEN", 61),
+@pytest.mark.parametrize("data_id, times, limit, value", [
+    ("00000007", 11, "MAX_N_EXT", 11),
+    ("00000329", 4, "MAX_TOTAL_LEN", 61),
 ])
-def test_programs_beyond_deepcads_limits_are_rejected(data, limit, value):
+def test_programs_beyond_deepcads_limits_are_rejected(data_id, times, limit, value):
     with pytest.raises(LimitExceeded) as info:
-        vectorize_dict(data)
+        vectorize_dict(repeat_extrudes(data_id, times))
     assert (info.value.limit, info.value.value, info.value.status) == (limit, value, "rejected")
 
 
