@@ -476,6 +476,7 @@ def test_fuzz_random_arrays_decode_or_raise_cad_errors(vec, dtype):
     decode_or_typed_error(vec.astype(dtype))
 
 
+@requires_deepcad
 @settings(max_examples=200, deadline=None)
 @given(st.sampled_from(range(len(reference_vectors))), st.integers(0, 60), st.lists(
     st.tuples(st.integers(0, 59), st.integers(0, 16), codes), max_size=4))
