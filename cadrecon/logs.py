@@ -3,8 +3,22 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 FORMAT = "%(levelname)s %(name)s: %(message)s"
+
+
+class _StderrHandler(logging.StreamHandler):
+    """A StreamHandler writing to whatever ``sys.stderr`` is at the time of each message (a
+    caller that redirects stderr, as a test capturing it does, gets the messages there)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:  # StreamHandler.__init__ sets it
+        pass
 
 
 def log_to_stderr(level: int = logging.INFO) -> None:
@@ -17,7 +31,7 @@ def log_to_stderr(level: int = logging.INFO) -> None:
     logger = logging.getLogger("cadrecon")
     logger.setLevel(level)
     if not any(getattr(handler, "cadrecon_stderr", False) for handler in logger.handlers):
-        handler = logging.StreamHandler()
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter(FORMAT))
         handler.cadrecon_stderr = True
         logger.addHandler(handler)

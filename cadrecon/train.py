@@ -17,7 +17,9 @@ from __future__ import annotations
 import logging
 import os
 import random
+import re
 import sys
+from argparse import ArgumentError
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +31,14 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from cadrecon.data.datamodule import ShardDataModule
-from cadrecon.models.checkpoint_io import WeightsOnlyCheckpointIO
+from cadrecon.models.checkpoint_io import (
+    CheckpointFileError,
+    WeightsOnlyCheckpointIO,
+    check_lightning_keys,
+    check_loop_state,
+    check_state_dict,
+    read_checkpoint_file,
+)
 from cadrecon.models.module import CadReconModule
 
 log = logging.getLogger(__name__)
@@ -62,19 +71,25 @@ class ExactResume(Callback):
 
 
 def newest_loadable_checkpoint(folder: Path) -> Path | None:
-    """The most recently written ``*.ckpt`` of ``folder`` that loads (weights_only, tensors
-    memory-mapped: cheap); a truncated or unreadable one is skipped with a warning."""
+    """The most recently written ``*.ckpt`` of ``folder`` that loads (the one checkpoint reader,
+    tensors memory-mapped); a truncated, unreadable or non-finite one is skipped with a warning."""
     candidates = sorted(folder.glob("*.ckpt"), key=lambda p: (p.stat().st_mtime, p.name == "last.ckpt"), reverse=True)
     for path in candidates:
         try:
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            if isinstance(checkpoint, dict) and "state_dict" in checkpoint:
-                return path
-            reason = "not a Lightning checkpoint (no 'state_dict')"
-        except Exception as error:  # noqa: BLE001 - torch.load raises anything from EOFError to RuntimeError
-            reason = f"{type(error).__name__}: {str(error).split('. ')[0]}"  # torch adds paragraphs of advice
+            read_checkpoint_file(path, mmap=True)
+            return path
+        except CheckpointFileError as error:
+            reason = str(error).removeprefix(f"{path}: ")
         log.warning("not resuming from %s: it does not load (%s); trying an older checkpoint", path, reason)
     return None
+
+
+def _is_finished(ckpt_path: str | None, trainer: Trainer) -> bool:
+    """``ckpt_path`` is at or past the trainer's ``max_steps``: fit resumed from it trains no step."""
+    if ckpt_path is None or trainer.max_steps is None or trainer.max_steps < 0 or not Path(ckpt_path).is_file():
+        return False
+    step = read_checkpoint_file(ckpt_path, mmap=True, check_finite=False).get("global_step")
+    return isinstance(step, int) and step >= trainer.max_steps
 
 
 def resume_checkpoint(trainer: Trainer) -> str | None:
@@ -89,6 +104,8 @@ def resume_checkpoint(trainer: Trainer) -> str | None:
 class CadReconCLI(LightningCLI):
     """LightningCLI with the callbacks every run needs, configurable under their own keys, and
     the checkpoint policy of the module doc."""
+
+    _argv: list[str] = []  # the command line (run_lightning_cli sets it), to say where a bad value was set
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_lightning_class_args(ExactResume, "exact_resume")
@@ -111,12 +128,181 @@ class CadReconCLI(LightningCLI):
             checkpoints.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
         return trainer
 
+    def _parse_ckpt_path(self) -> None:
+        """Lightning's step (the checkpoint's ``hyper_parameters`` over the ``model`` section), with
+        the file read by the one checkpoint reader first: a file that is not a usable checkpoint
+        is one line naming it, before anything is built."""
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if not ckpt_path:
+            return
+        hparams = dict(read_checkpoint_file(ckpt_path, mmap=True).get("hyper_parameters") or {})
+        hparams.pop("_instantiator", None)
+        if not hparams:
+            return
+        if "_class_path" in hparams:
+            hparams = {"class_path": hparams.pop("_class_path"), "dict_kwargs": hparams}
+        try:
+            self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
+        except (ArgumentError, SystemExit) as error:
+            raise CheckpointFileError(f"{ckpt_path}: the checkpoint of another model: its hyper_parameters are not "
+                                      f"this model's arguments ({one_line(str(error))})") from None
+
+    def instantiate_classes(self) -> None:
+        """Build the model, data and trainer; a constructor refusing a configured value (an unknown
+        registry name, a bad argument) is a :class:`ConfigError` naming the key where it can."""
+        try:
+            super().instantiate_classes()
+        except (KeyError, TypeError, ValueError) as error:
+            if isinstance(error, (CheckpointFileError, ConfigError)):
+                raise
+            what = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+            raise ConfigError(self._locate_value(one_line(str(what)))) from error
+
+    def _locate_value(self, what: str) -> str:
+        """``<file>: <key>: <what>`` for a refused value that ``what`` quotes (``'nope'``) and
+        one key of the config holds; ``what`` alone otherwise."""
+        quoted = set(re.findall(r"'([^']+)'", what))
+        config = self.config.get(self.subcommand) if self.subcommand else self.config
+        items = _flat_items(config.as_dict() if hasattr(config, "as_dict") else dict(config))
+        # the key whose value is quoted (an unknown name), or whose name is (an unexpected argument)
+        keys = [key for key, value in items if isinstance(value, str) and value in quoted] \
+            or [key for key, _ in items if key.rsplit(".", 1)[-1] in quoted]
+        if len(keys) != 1:
+            return what
+        return f"{config_source(self._argv, keys[0])}: {keys[0]}: {what}"
+
+    def _check_against_model(self, ckpt_path: str | None, resume: bool = False) -> None:
+        """``ckpt_path`` holds what the Trainer restores (``resume``: for ``fit``) and weights that fit
+        the configured model, checked before any work; its finiteness was checked as it was parsed."""
+        if ckpt_path is not None and Path(ckpt_path).is_file():
+            checkpoint = read_checkpoint_file(ckpt_path, mmap=True, check_finite=False)
+            check_lightning_keys(ckpt_path, checkpoint, resume=resume)
+            loop = f"{self.subcommand or 'fit'}_loop"
+            check_loop_state(ckpt_path, checkpoint, loop, getattr(self.trainer, loop).state_dict())
+            check_state_dict(ckpt_path, checkpoint, self.model)
+
     def fit(self, model, ckpt_path: str | None = None, **kwargs: Any) -> None:
-        """``trainer.fit``, resuming by default (module doc)."""
+        """``trainer.fit``, resuming by default (module doc); the shards' manifest is read first,
+        also when the run it resumes is finished (and would read no shard)."""
         # .get: a subclass that builds its own parser (without --fresh) resumes always
         if ckpt_path is None and not self.config[self.subcommand].get("fresh", False):
             ckpt_path = resume_checkpoint(self.trainer)
+        self._check_against_model(ckpt_path, resume=True)
+        check_shards = getattr(self.datamodule, "check_shards", None)
+        if check_shards is not None:  # a finished run reads no shard: verify them then
+            check_shards(("train", "validation"), verify=_is_finished(ckpt_path, self.trainer))
         self.trainer.fit(model, ckpt_path=ckpt_path, **kwargs)
+
+    def validate(self, model, ckpt_path: str | None = None, **kwargs: Any) -> Any:
+        self._check_against_model(ckpt_path)
+        return self.trainer.validate(model, ckpt_path=ckpt_path, **kwargs)
+
+    def test(self, model, ckpt_path: str | None = None, **kwargs: Any) -> Any:
+        self._check_against_model(ckpt_path)
+        return self.trainer.test(model, ckpt_path=ckpt_path, **kwargs)
+
+    def predict(self, model, ckpt_path: str | None = None, **kwargs: Any) -> Any:
+        self._check_against_model(ckpt_path)
+        return self.trainer.predict(model, ckpt_path=ckpt_path, **kwargs)
+
+
+# ------------------------------------------------------------------------------ config errors
+class ConfigError(ValueError):
+    """A config the CLI cannot use; the message is ``<file>: <key>: <what>`` (or as much of it as
+    is known), printed as one line without the usage."""
+
+
+def one_line(text: str, limit: int = 400) -> str:
+    """``text`` on one line (whitespace runs collapsed), cut at ``limit`` characters."""
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _flat_items(node: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    """(dotted key, value) of every leaf of a nested mapping."""
+    if not isinstance(node, dict):
+        return [(prefix, node)]
+    items = []
+    for key, value in node.items():
+        items += _flat_items(value, f"{prefix}.{key}" if prefix else str(key))
+    return items
+
+
+def _config_files(argv: list[str]) -> list[str]:
+    files, arguments = [], iter(argv)
+    for argument in arguments:
+        if argument in ("-c", "--config"):
+            files.append(next(arguments, ""))
+        elif argument.startswith("--config="):
+            files.append(argument.split("=", 1)[1])
+    return files
+
+
+def _has_key(document: Any, key: str) -> bool:
+    for part in key.split("."):
+        if not isinstance(document, dict) or part not in document:
+            return False
+        document = document[part]
+    return True
+
+
+def config_source(argv: list[str], key: str) -> str:
+    """Where ``key`` was last set: ``the command line`` (``--key=value`` / ``--key value``), or
+    the last config file given with ``-c`` that holds it."""
+    import yaml
+
+    source = "the command line"
+    for argument in argv:
+        if argument.split("=", 1)[0] == f"--{key}" or argument.split("+=", 1)[0] == f"--{key}":
+            return source
+    for file in reversed(_config_files(argv)):
+        try:
+            if _has_key(yaml.safe_load(Path(file).read_text()), key):
+                return file
+        except (OSError, yaml.YAMLError, UnicodeDecodeError):
+            continue
+    return source
+
+
+def _yaml_problem(file: str) -> str | None:
+    """``<file>: <what>`` for a config file that is missing or not YAML, None for a good one."""
+    import yaml
+
+    try:
+        yaml.safe_load(Path(file).read_text())
+    except FileNotFoundError:
+        return f"{file}: no such file"
+    except (OSError, UnicodeDecodeError) as error:
+        return f"{file}: cannot be read ({one_line(str(error))})"
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        return f"{file}: not valid YAML: {getattr(error, 'problem', None) or one_line(str(error))}{where}"
+    return None
+
+
+def describe_argument_error(argv: list[str], error: Exception) -> str:
+    """jsonargparse's complaint about ``argv`` as ``<file>: <key>: <what>`` on one line."""
+    message = str(error)
+    if "Problems parsing config" in message or "File does not exist" in message:
+        for file in _config_files(argv):
+            problem = _yaml_problem(file)
+            if problem:
+                return problem
+    found = re.search(r"does not accept option '([^']+)'", message)
+    if found:
+        key = found.group(1)
+        return f"{config_source(argv, key)}: {key}: not a key of the config"
+    found = re.search(r"unrecognized arguments: (\S+)", message)
+    if found:
+        key = found.group(1).lstrip("-").split("=", 1)[0]
+        return f"the command line: {key}: not a key of the config"
+    found = re.search(r'Parser key "([^"]+)":\s*(.*)', message, re.DOTALL)
+    if found:
+        key, what = found.group(1), one_line(found.group(2))
+        return f"{config_source(argv, key)}: {key}: {what}"
+    return one_line(message)
 
 
 def run_lightning_cli(argv: list[str], run: bool = True, model_class: type = CadReconModule,
@@ -128,6 +314,9 @@ def run_lightning_cli(argv: list[str], run: bool = True, model_class: type = Cad
     # LightningCLI reads sys.argv (and DDP re-launches the script with it), so a programmatic
     # call (the quickstart) presents its arguments there too.
     saved, sys.argv = sys.argv, [sys.argv[0], *argv]
+    cli_class._argv = list(argv)  # where a refused value came from (ConfigError)
+    # a bad config raises (one line naming the file and key, README), never prints the usage
+    no_exit = {"exit_on_error": False}
     try:
         return cli_class(
             model_class,
@@ -135,6 +324,9 @@ def run_lightning_cli(argv: list[str], run: bool = True, model_class: type = Cad
             run=run,
             seed_everything_default=0,
             save_config_kwargs={"overwrite": True},
+            parser_kwargs={**no_exit, **{command: dict(no_exit) for command in ("fit", "validate", "test", "predict")}},
         )
+    except ArgumentError as error:
+        raise ConfigError(describe_argument_error(argv, error)) from None
     finally:
         sys.argv = saved

@@ -94,14 +94,13 @@ def test_a_checkpoint_with_a_pickled_payload_is_refused_by_the_cli(tiny_shards, 
 
 def test_a_restore_through_the_trainer_refuses_a_payload(tiny_shards, tmp_path, evil_checkpoint, monkeypatch):
     """As the quickstart and the report gallery restore: trainer.test/predict(ckpt_path=...)."""
-    import pickle
-
+    from cadrecon.models.checkpoint_io import CheckpointFileError
     from cadrecon.train import run_lightning_cli
 
     evil, marker = evil_checkpoint
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     cli = run_lightning_cli([*CONFIGS, f"--data.root={tiny_shards}", f"--trainer.default_root_dir={tmp_path}",
                              "--trainer.logger=false", "--data.num_workers=0"], run=False)
-    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+    with pytest.raises(CheckpointFileError, match=r"evil\.ckpt: holds a \S+ object, which torch\.load\(weights_only"):
         cli.trainer.test(cli.model, datamodule=cli.datamodule, ckpt_path=str(evil))
     assert not marker.exists(), "the checkpoint's payload ran"

@@ -6,11 +6,16 @@ fails on the code before the issue; all are fast (tiny inputs)."""
 
 from __future__ import annotations
 
+import re
+import shutil
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from test_data_values import SIZE, sample_members
+import torch
+from conftest import ROOT
+from test_data_values import SIZE, sample_members, write_dataset
 
 from cadrecon.cli import main
 from cadrecon.data.reading import RemoteOptions, ShardError, decode_sample, iter_shard_samples, read_url
@@ -61,3 +66,148 @@ def test_a_frame_of_another_size_names_the_shard_sample_and_member():
                                          r"member 000.png 28x28"):
         decode_sample(raw)
     assert decode_sample(raw, frames=[0, 1]).images.shape == (2, SIZE, SIZE, 3)  # the other frames still load
+
+
+# ----------------------------------------------- 2. one checkpoint reader, for every command
+CONFIGS = ["-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml")]
+class Payload:
+    """Unpickling this runs code: it creates ``marker``."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+@pytest.fixture(scope="module")
+def good_checkpoint(tmp_path_factory) -> Path:
+    """A checkpoint of the tests' tiny model, as ``fit`` would save it (untrained weights)."""
+    from cadrecon.train import run_lightning_cli
+
+    folder = tmp_path_factory.mktemp("good")
+    cli = run_lightning_cli([*CONFIGS, f"--data.root={folder}", "--trainer.logger=false",
+                             f"--trainer.default_root_dir={folder}"], run=False)
+    path = folder / "good.ckpt"
+    loops = {name: getattr(cli.trainer, name).state_dict()
+             for name in ("fit_loop", "validate_loop", "test_loop", "predict_loop")}
+    torch.save({"state_dict": cli.model.state_dict(), "global_step": 4, "epoch": 0, "loops": loops,
+                "optimizer_states": [], "lr_schedulers": [], "pytorch-lightning_version": "2.6.6",
+                "hyper_parameters": dict(cli.model.hparams)}, path)
+    return path
+
+
+def bad_checkpoints(good: Path, folder: Path) -> dict[str, tuple[Path, str]]:
+    """name -> (a file that is not a usable checkpoint, what its error must say)."""
+    checkpoint = torch.load(good, weights_only=True)
+    state = checkpoint["state_dict"]
+    files: dict[str, tuple[object, str]] = {
+        "empty": (b"", "empty file, not a checkpoint"),
+        "truncated": (good.read_bytes()[: good.stat().st_size // 2], "truncated or damaged checkpoint"),
+        "random": (np.random.default_rng(0).bytes(4096), "not a PyTorch checkpoint"),
+        "tensors": (dict(state), r"not a Lightning checkpoint \(no 'state_dict'"),
+        "payload": ({**checkpoint, "callbacks": {"x": Payload(folder / "payload-ran")}},
+                    r"holds a \S+ object, which torch.load\(weights_only=True\) refuses"),
+        "nan": ({**checkpoint, "state_dict": {**state, next(iter(state)): torch.full_like(next(iter(state.values())),
+                                                                                          float("nan"))}},
+                r"non-finite weights \(NaN or infinity in 1 of \d+ tensors, first: "),
+        "fewer": ({**checkpoint, "state_dict": dict(list(state.items())[1:])},
+                  r"the weights of another model: state_dict does not match the configured model: 1 missing"),
+        "other_hparams": ({**checkpoint, "hyper_parameters": {**checkpoint["hyper_parameters"], "depth_of_field": 3}},
+                          "the checkpoint of another model: its hyper_parameters are not this model's arguments"),
+    }
+    made = {}
+    for name, (content, message) in files.items():
+        path = folder / f"{name}.ckpt"
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            torch.save(content, path)
+        made[name] = (path, message)
+    return made
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("command", ["test", "validate", "fit"])
+def test_every_lightning_command_refuses_a_bad_checkpoint_in_one_line(command, good_checkpoint, tmp_path, capsys,
+                                                                       monkeypatch):
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # torch < 2.6's default: weights_only must be ours
+    base = [command, *CONFIGS, f"--data.root={tmp_path / 'no-shards'}", "--trainer.logger=false",
+            f"--trainer.default_root_dir={tmp_path / 'run'}"]
+    for name, (path, message) in bad_checkpoints(good_checkpoint, tmp_path).items():
+        code, err = run_cli([*base, f"--ckpt_path={path}"], capsys)
+        assert code == 2, (name, err[-3000:])
+        line = one_error_line(err, command)
+        assert re.search(rf"error: {re.escape(str(path))}: {message}", line), (name, line)
+        assert "weights_only=False" not in err and "Weights only load failed" not in err
+    assert not (tmp_path / "payload-ran").exists(), "the checkpoint's payload ran"
+    # the good checkpoint passes, and the command fails on the missing shards instead
+    code, err = run_cli([*base, f"--ckpt_path={good_checkpoint}"], capsys)
+    assert code == 2 and "no-shards" in one_error_line(err, command), err[-3000:]
+
+
+def test_reconstruct_and_lightning_share_the_reader(good_checkpoint, tmp_path):
+    from cadrecon.models.checkpoint_io import CheckpointFileError, WeightsOnlyCheckpointIO
+    from cadrecon.reconstruct.checkpoint import load_model
+    from cadrecon.reconstruct.errors import ReconstructError
+
+    for name, (path, message) in bad_checkpoints(good_checkpoint, tmp_path).items():
+        if name == "other_hparams":
+            continue  # a file that reads; its hyper_parameters are refused by the model's rebuild
+        if name != "fewer":
+            with pytest.raises(CheckpointFileError, match=rf"^{re.escape(str(path))}: {message}"):
+                WeightsOnlyCheckpointIO().load_checkpoint(path)
+        with pytest.raises(ReconstructError, match=re.escape(str(path))):
+            load_model(str(path), "cpu")
+    assert not (tmp_path / "payload-ran").exists()
+
+
+# -------------------------------------------- 8. fit resuming a finished run reads the manifest
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("damage", ["missing", "altered", "manifest"])
+def test_resuming_a_finished_run_checks_the_shards(damage, good_checkpoint, tmp_path, capsys):
+    shards = write_dataset(tmp_path / "shards", {"train": [sample_members(0), sample_members(1)],
+                                                 "validation": [sample_members(2)]})
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(good_checkpoint, run / "checkpoints" / "last.ckpt")  # step 4 = tiny.yaml's max_steps: finished
+    victim = shards / "train-000000.tar"
+    if damage == "missing":
+        victim.unlink()
+    elif damage == "altered":
+        data = bytearray(victim.read_bytes())
+        data[700] ^= 0xFF
+        victim.write_bytes(bytes(data))
+    else:
+        (shards / "manifest.json").write_text("{not json")
+    code, err = run_cli(["fit", *CONFIGS, f"--data.root={shards}", "--trainer.logger=false",
+                         f"--trainer.default_root_dir={run}"], capsys)
+    assert code == 2, err[-3000:]
+    line = one_error_line(err, "fit")
+    assert str(victim if damage != "manifest" else shards / "manifest.json") in line, line
+
+
+# ------------------------------------ 3 and 6. config errors: one line naming the file and key
+@pytest.mark.timeout(240)
+def test_config_errors_are_one_line_naming_the_file_and_key(tmp_path, capsys):
+    (tmp_path / "key.yaml").write_text("model:\n  aggregatr: mean\n")
+    (tmp_path / "value.yaml").write_text("model:\n  latent_dim: abc\n")
+    (tmp_path / "broken.yaml").write_text("model: [1\n")
+    (tmp_path / "name.yaml").write_text("model:\n  aggregator: nope\n")
+    base = ["fit", *CONFIGS, f"--data.root={tmp_path / 'no-shards'}", "--trainer.logger=false"]
+    cases = [
+        (["--model.aggregator=nope"],
+         "the command line: model.aggregator: unknown aggregator 'nope'; known: attention, max, mean"),
+        (["-c", str(tmp_path / "name.yaml")], f"{tmp_path / 'name.yaml'}: model.aggregator: unknown aggregator 'nope'"),
+        (["--data.selection=nope"], "the command line: data.selection: unknown selection 'nope'"),
+        (["-c", str(tmp_path / "key.yaml")], f"{tmp_path / 'key.yaml'}: model.aggregatr: not a key of the config"),
+        (["-c", str(tmp_path / "value.yaml")], f"{tmp_path / 'value.yaml'}: model.latent_dim: Expected a "),
+        (["-c", str(tmp_path / "broken.yaml")], f"{tmp_path / 'broken.yaml'}: not valid YAML: "),
+        (["-c", str(tmp_path / "none.yaml")], f"{tmp_path / 'none.yaml'}: no such file"),
+        (["--model.nokey=1"], "the command line: model.nokey: not a key of the config"),
+        (["--model.backbone_kwargs.nope=1"], "the command line: model.backbone_kwargs.nope: "),
+    ]
+    for extra, message in cases:
+        code, err = run_cli([*base, *extra], capsys)
+        assert code == 2, (extra, err[-3000:])
+        assert one_error_line(err, "fit").startswith(f"cadrecon fit: error: {message}"), (extra, err[-2000:])

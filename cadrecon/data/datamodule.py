@@ -229,6 +229,19 @@ class ShardDataModule(pl.LightningDataModule):
         trainer = getattr(self, "trainer", None)
         return (trainer.global_rank, trainer.world_size) if trainer is not None else distributed_rank_world()
 
+    def check_shards(self, splits: tuple[str, ...] = ("train", "validation"), verify: bool = False) -> None:
+        """The manifest reads and every local shard of ``splits`` it lists is there (with
+        ``verify``, and ``verify_checksums`` on, not lenient: matches its SHA-256 too); raises
+        ShardError naming what is wrong. ``cadrecon fit`` calls it before it starts or resumes,
+        so that resuming a finished run, which reads no shard, still notices a damaged folder."""
+        for split in splits:
+            reader = self.shard_reader(split)
+            if split == "train" and not reader.shards.total:
+                raise ShardError(f"no training samples: the manifest of {self.root} lists no non-empty train shard")
+            if verify and not self.hparams.lenient:
+                for index in range(len(reader.shards.urls)):
+                    reader._verify(index)
+
     def shard_reader(self, split: str) -> ShardReader:
         """The reader of ``split``'s shards, as the manifest lists them."""
         shards = SplitShards.from_manifest(self.root, split, self.remote)

@@ -15,7 +15,6 @@ keys); ``datamodule_hyper_parameters`` and ``global_step``, handed back as they 
 from __future__ import annotations
 
 import inspect
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,26 +46,15 @@ class TrainedRun:
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A Lightning checkpoint with the model's ``hyper_parameters``, read with ``weights_only=True``."""
-    import torch
+    """A Lightning checkpoint with the model's ``hyper_parameters``, read by the one checkpoint
+    reader (:func:`cadrecon.models.checkpoint_io.read_checkpoint_file`: weights only, finite)."""
+    from cadrecon.models.checkpoint_io import CheckpointFileError, read_checkpoint_file
 
     path = Path(path)
-    if not path.exists():
-        raise RunLoadError(f"checkpoint {path}: no such file")
-    if not path.is_file():
-        raise RunLoadError(f"checkpoint {path}: not a file")
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch.load raises anything from KeyError to EOFError on non-checkpoints
-        refused = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
-        if refused:
-            raise RunLoadError(f"checkpoint {path}: holds a {refused.group(1)} object, which "
-                               f"torch.load(weights_only=True) refuses; only tensors and plain containers "
-                               f"are accepted") from exc
-        raise RunLoadError(f"checkpoint {path}: not a PyTorch checkpoint ({type(exc).__name__})") from exc
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
-        found = [str(k) for k in checkpoint][:6] if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise RunLoadError(f"checkpoint {path}: not a Lightning checkpoint (no 'state_dict'; found {found})")
+        checkpoint = read_checkpoint_file(path)
+    except CheckpointFileError as exc:
+        raise RunLoadError(str(exc)) from None
     if not isinstance(checkpoint.get("hyper_parameters"), dict):
         raise RunLoadError(f"checkpoint {path}: lacks the model's 'hyper_parameters' (saved without "
                            f"save_hyperparameters?), so the model cannot be rebuilt")
@@ -92,6 +80,8 @@ def load_run(checkpoint: str | Path, **overrides: Any) -> TrainedRun:
     :class:`RunLoadError` naming the file for anything that does not fit."""
     import torch
 
+    from cadrecon.models.checkpoint_io import state_dict_mismatch
+
     path = Path(checkpoint)
     saved = read_checkpoint(path)
     hyper_parameters = saved["hyper_parameters"]
@@ -103,15 +93,10 @@ def load_run(checkpoint: str | Path, **overrides: Any) -> TrainedRun:
     state = saved["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise RunLoadError(f"checkpoint {checkpoint}: 'state_dict' is not a mapping of names to tensors")
-    expected = module.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    reshaped = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
-    if missing or unexpected or reshaped:
-        parts = [f"{len(names)} {what} (first: {names[0]})" for what, names in
-                 (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped)) if names]
+    mismatch = state_dict_mismatch(module.state_dict(), state)
+    if mismatch:
         raise RunLoadError(f"checkpoint {checkpoint}: state_dict does not match the model its hyper_parameters "
-                           f"describe: {'; '.join(parts)} keys")
+                           f"describe: {mismatch} (the weights of another model)")
     module.load_state_dict(state, strict=True)
     return TrainedRun(module=module, path=path, hyper_parameters=hyper_parameters,
                       data=saved.get("datamodule_hyper_parameters") or {}, global_step=saved.get("global_step"))
