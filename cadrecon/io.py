@@ -100,3 +100,32 @@ def write_json_atomic(path: str | os.PathLike, value: Any, sort_keys: bool = Fal
     ``write_atomic``."""
     text = json.dumps(strict_json_value(value), indent=2, sort_keys=sort_keys, allow_nan=False)
     write_atomic(path, text + "\n")
+
+
+def load_npy(source: bytes | str | os.PathLike) -> Any:
+    """The array of a ``.npy`` file (a path) or its bytes, never unpickling, its header checked
+    before anything is allocated: a header that claims more data than the file holds (a flipped
+    digit asking for terabytes) is a ValueError saying so, not a MemoryError."""
+    import io
+
+    import numpy as np
+    from numpy.lib import format as npy_format
+
+    stream = io.BytesIO(source) if isinstance(source, bytes) else open(source, "rb")
+    with stream:
+        try:
+            version = npy_format.read_magic(stream)
+            read_header = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+            shape, _, dtype = read_header(stream, max_header_size=10000)
+        except (ValueError, EOFError, SyntaxError, TypeError) as error:
+            raise ValueError(f"not a .npy array ({error})") from None
+        if dtype.hasobject:
+            raise ValueError("a .npy array of Python objects (it would need unpickling)")
+        claimed = math.prod(shape) * dtype.itemsize
+        start = stream.tell()
+        size = stream.seek(0, os.SEEK_END)
+        if claimed > size - start:
+            raise ValueError(f"the .npy header claims shape {shape} of {dtype} ({claimed} bytes), but the file "
+                             f"holds {size - start} bytes of data")
+        stream.seek(0)
+        return np.load(stream, allow_pickle=False)

@@ -137,6 +137,15 @@ def score_deepcad_models(cli, checkpoint: str, cad_json: str, out: Path, program
             "retrieval": retrieved}
 
 
+def _check_deepcad_json(folder: str) -> None:
+    """``--deepcad-json``: a folder holding DeepCAD models; an error naming it otherwise."""
+    from cadrecon.data.sources import DeepCADSource
+
+    refs, rejected = DeepCADSource(folder, split_fractions=(0.0, 0.0, 1.0)).models()
+    if not refs and not rejected:
+        raise ValueError(f"{folder}: no DeepCAD models (*.json, *.h5) in it (--deepcad-json)")
+
+
 def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: str | None = None,
                workers: int = 2, max_steps: int | None = None, gallery_items: int = 6,
                deepcad_json: str | None = None) -> dict[str, Any]:
@@ -152,6 +161,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     config_path = Path(config) if config else DEFAULT_CONFIG
     if not config_path.is_file():
         raise FileNotFoundError(f"quickstart config not found: {config_path} (pass --config)")
+    if deepcad_json:  # before the synthetic build: a mistyped folder costs nothing
+        _check_deepcad_json(deepcad_json)
     out = check_output_dir(out)
     shards, train_dir = out / "shards", out / "train"
     started = time.time()

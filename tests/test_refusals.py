@@ -211,3 +211,119 @@ def test_config_errors_are_one_line_naming_the_file_and_key(tmp_path, capsys):
         code, err = run_cli([*base, *extra], capsys)
         assert code == 2, (extra, err[-3000:])
         assert one_error_line(err, "fit").startswith(f"cadrecon fit: error: {message}"), (extra, err[-2000:])
+
+
+# --------------------------------------------- 1. quickstart checks --deepcad-json before work
+@pytest.mark.parametrize("which", ["missing", "empty"])
+def test_quickstart_checks_the_deepcad_folder_before_building(which, tmp_path, capsys):
+    folder = tmp_path / "cad_json"
+    if which == "empty":
+        (folder / "0000").mkdir(parents=True)
+    code, err = run_cli(["quickstart", "--out", str(tmp_path / "run"), "--deepcad-json", str(folder)], capsys)
+    assert code == 2 and str(folder) in one_error_line(err, "quickstart"), err[-3000:]
+    assert not (tmp_path / "run").exists(), "work started before the check"
+
+
+# --------------------------------------------------- 4. data build of a folder with no models
+def test_data_build_of_a_folder_without_models_is_refused(tmp_path, capsys):
+    (tmp_path / "cad_json" / "0000").mkdir(parents=True)
+    (tmp_path / "cad_json" / "notes.txt").write_text("no model here")
+    code, err = run_cli(["data", "build", "--source", "deepcad", "--root", str(tmp_path / "cad_json"),
+                         "-o", str(tmp_path / "out"), "--no-progress"], capsys)
+    assert code == 2, err[-3000:]
+    assert f"{(tmp_path / 'cad_json').resolve()}: no models found" in one_error_line(err, "data")
+    assert not (tmp_path / "out" / "manifest.json").exists()
+
+
+@pytest.mark.parametrize("parts, part, message", [
+    (0, 0, "--parts must be at least 1"), (-3, 0, "--parts must be at least 1"), (4, 4, r"--part must be in 0\.\.3")])
+def test_parts_out_of_range_say_which_option(parts, part, message, tmp_path, capsys):
+    code, err = run_cli(["data", "build", "--source", "synth", "-n", "2", "--parts", str(parts), "--part", str(part),
+                         "-o", str(tmp_path / "out"), "--no-progress"], capsys)
+    assert code == 2 and re.search(message, one_error_line(err, "data")), err[-3000:]
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------ 4. silent accepts
+def test_a_still_image_named_mp4_is_not_a_video(tmp_path):
+    from PIL import Image
+
+    from cadrecon.reconstruct.errors import ReconstructError
+    from cadrecon.reconstruct.inputs import read_video
+
+    for suffix, kind in ((".png", "PNG"), (".jpg", "JPEG")):
+        still = tmp_path / f"still{suffix}.mp4"
+        Image.fromarray(np.full((32, 32, 3), 128, np.uint8)).save(still, format=kind)
+        message = rf"video {re.escape(str(still))}: a still {kind} image, not a video"
+        with pytest.raises(ReconstructError, match=message):
+            read_video(str(still))
+
+
+def _result(path: Path, out_rows: int, gt_rows: int = 4) -> Path:
+    import h5py
+    from test_data_values import program
+
+    with h5py.File(path, "w") as fp:
+        fp["out_vec"] = np.resize(program().astype(np.int64), (out_rows, 17))
+        fp["gt_vec"] = np.resize(program().astype(np.int64), (gt_rows, 17))
+    return path
+
+
+def test_a_result_longer_than_the_format_is_refused_not_scored(tmp_path, capsys):
+    results = tmp_path / "results"
+    results.mkdir()
+    _result(results / "00000001_vec.h5", 4)
+    long = _result(results / "00000002_vec.h5", 200_000)
+    code, err = run_cli(["eval", "deepcad", "--results", str(results)], capsys)
+    assert code == 2, err[-3000:]
+    line = one_error_line(err, "eval")
+    assert str(long) in line and "'out_vec' has 200000 rows; DeepCAD's format holds at most 60" in line, line
+
+
+@pytest.mark.parametrize("protocol, option", [("deepcad", "--points=0"), ("deepcad", "--points=-5"),
+                                              ("deepcad", "--workers=0"), ("cadrille", "--points=0")])
+def test_eval_refuses_zero_points_before_work(protocol, option, tmp_path, capsys):
+    results = tmp_path / "results"
+    results.mkdir()
+    _result(results / "00000001_vec.h5", 4)
+    extra = ["--gt-mesh", str(tmp_path)] if protocol == "cadrille" else []
+    code, err = run_cli(["eval", protocol, "--results", str(results), *extra, option], capsys)
+    assert code == 2 and option.split("=")[0] in one_error_line(err, "eval"), err[-3000:]
+
+
+def test_render_previews_exits_1_when_nothing_was_drawn(tmp_path, capsys):
+    (tmp_path / "broken.npy").write_bytes(b"not an array")
+    code, err = run_cli(["render", "previews", str(tmp_path / "broken.npy"), "-o", str(tmp_path / "out")], capsys)
+    assert code == 1 and "no input gave a result" in err, err[-3000:]
+    assert "broken" in (tmp_path / "out" / "report.json").read_text()
+
+
+# ----------------------------------------------- 5. .npy headers that claim impossible shapes
+def _npy_claiming(rows: int) -> bytes:
+    """A (4, 17) int16 .npy whose header claims ``rows`` rows (padded to the same header length)."""
+    from test_data_values import npy, program
+
+    data = npy(program())
+    header_end = data.index(b"\n") + 1
+    header = data[:header_end].replace(b"(4, 17)", f"({rows}, 17)".encode())
+    body = header[:-1].rstrip(b" ")
+    header = body + b" " * (header_end - 1 - len(body)) + b"\n"
+    assert len(header) == header_end
+    return header + data[header_end:]
+
+
+def test_an_npy_header_claiming_terabytes_is_refused_by_its_header(tmp_path):
+    from cadrecon.cad.deepcad_io import read_vector_file
+    from cadrecon.cad.errors import MalformedSource
+
+    path = tmp_path / "huge.npy"
+    path.write_bytes(_npy_claiming(10 ** 11))
+    with pytest.raises(MalformedSource, match=r"header claims shape \(100000000000, 17\) of int16 \(3400000000000 "
+                                              r"bytes\), but the file holds 136 bytes") as caught:
+        read_vector_file(path)
+    assert str(path) in str(caught.value) and "MemoryError" not in str(caught.value)
+    raw = dict(sample_members(0))
+    raw.update({"cad.npy": _npy_claiming(10 ** 11), "__url__": "s/train-000000.tar", "__key__": "m000"})
+    with pytest.raises(ShardError, match=r"sample s/train-000000.tar:m000 cannot be decoded: member cad.npy: "
+                                         r"ValueError: the .npy header claims shape"):
+        decode_sample(raw)

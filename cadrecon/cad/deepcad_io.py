@@ -26,7 +26,7 @@ import numpy as np
 from cadrecon.cad.constants import ARGS_DIM, EOS_IDX, EOS_VEC, MAX_TOTAL_LEN, N_COMMANDS, PAD_VAL, ROW_WIDTH
 from cadrecon.cad.errors import CadError, LimitExceeded, MalformedSource
 from cadrecon.cad.sequence import CADSequence, program_rows
-from cadrecon.io import write_atomic
+from cadrecon.io import load_npy, write_atomic
 
 PathLike = str | os.PathLike
 
@@ -100,16 +100,21 @@ def _checked_codes(rows: np.ndarray, what: str, source: str) -> np.ndarray:
     return rows
 
 
-def _read_int_dataset(fp: h5py.File, name: str, source: str) -> np.ndarray:
+def _read_int_dataset(fp: h5py.File, name: str, source: str, max_rows: int | None = None) -> np.ndarray:
+    """An int (N, 17) dataset, its shape and type checked from its header before it is read
+    (with ``max_rows``: at most that many rows)."""
     if name not in fp:
         raise MalformedSource(f"no dataset {name!r} (has {sorted(fp.keys())})", source=source)
-    if not isinstance(fp[name], h5py.Dataset):
+    dataset = fp[name]
+    if not isinstance(dataset, h5py.Dataset):
         raise MalformedSource(f"{name!r} is an HDF5 group, expected an int (N, {ROW_WIDTH}) dataset", source=source)
-    data = fp[name][()]
-    if data.ndim != 2 or data.shape[1] != ROW_WIDTH or data.dtype.kind not in "iu":
-        raise MalformedSource(f"dataset {name!r} is {data.dtype} {data.shape}, expected int (N, {ROW_WIDTH})",
+    shape, dtype = dataset.shape, dataset.dtype
+    if shape is None or len(shape) != 2 or shape[1] != ROW_WIDTH or dtype.kind not in "iu":
+        raise MalformedSource(f"dataset {name!r} is {dtype} {shape}, expected int (N, {ROW_WIDTH})", source=source)
+    if max_rows is not None and shape[0] > max_rows:
+        raise MalformedSource(f"dataset {name!r} has {shape[0]} rows; DeepCAD's format holds at most {max_rows}",
                               source=source)
-    return _checked_codes(data.astype(np.int64), f"dataset {name!r}", source)
+    return _checked_codes(dataset[()].astype(np.int64), f"dataset {name!r}", source)
 
 
 def _open_h5(path: PathLike) -> h5py.File:
@@ -136,7 +141,7 @@ def read_vector_file(path: PathLike) -> np.ndarray:
         return read_cad_vec(path)
     if suffix == ".npy":
         try:
-            array = np.load(path, allow_pickle=False)
+            array = load_npy(path)  # its header checked before anything is allocated
         except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty or truncated file
             raise MalformedSource(f"cannot read as .npy: {exc}", source=str(path)) from exc
         try:
@@ -177,7 +182,8 @@ def write_result(folder: PathLike, data_id: str, out_vec: np.ndarray, gt_vec: np
 def read_result(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(out_vec, gt_vec) of one ``<id>_vec.h5``."""
     with _open_h5(path) as fp:
-        return _read_int_dataset(fp, "out_vec", str(path)), _read_int_dataset(fp, "gt_vec", str(path))
+        return (_read_int_dataset(fp, "out_vec", str(path), MAX_TOTAL_LEN),
+                _read_int_dataset(fp, "gt_vec", str(path), MAX_TOTAL_LEN))
 
 
 def iter_results(folder: PathLike) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:

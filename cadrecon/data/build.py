@@ -105,7 +105,9 @@ def plan_shards(models: Sequence[ModelRef], shard_size: int) -> list[Shard]:
 
 def part_shards(shards: Sequence[Shard], parts: int, part: int) -> list[Shard]:
     """The shards part ``part`` of ``parts`` builds: every ``parts``-th, starting at ``part``."""
-    if parts < 1 or not 0 <= part < parts:
+    if parts < 1:
+        raise ValueError(f"the number of parts must be at least 1, got {parts}")
+    if not 0 <= part < parts:
         raise ValueError(f"part must be in 0..{parts - 1} for {parts} parts, got {part}")
     return list(shards[part::parts])
 
@@ -283,10 +285,14 @@ def build_shards(source: ModelSource, out: str | Path, settings: BuildSettings =
             raise BuildError(f"--depth needs a renderer that gives depth maps; {settings.renderer!r} does not "
                              f"(use egl or raycast)")
     out = check_output_dir(out)
-    (out / RECORDS_DIR).mkdir(exist_ok=True)
     started, started_cpu = time.perf_counter(), time.process_time()
 
     refs, source_rejections = source.models()
+    if not refs and not source_rejections:
+        where = source.describe().get("root")
+        raise BuildError(f"{where}: no models found (source {source.name})" if where
+                         else f"source {source.name} gives no models")
+    (out / RECORDS_DIR).mkdir(exist_ok=True)
     shards = plan_shards(refs, settings.shard_size)
     build = {"format": FORMAT, "settings": asdict(settings), "source": source.describe(), "parts": parts}
     _check_build_record(out, build)

@@ -44,6 +44,10 @@ def build(source: str, out: str, seed: int = 0, views: int = 36, size: int = 224
 
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}; known: {', '.join(SOURCES.names())}")
+    if parts < 1:
+        raise ValueError(f"--parts must be at least 1 (the number of parts the build is split into), got {parts}")
+    if not 0 <= part < parts:
+        raise ValueError(f"--part must be in 0..{parts - 1} for --parts {parts}, got {part}")
     entry = SOURCES.get(source)
     everyone = source_options()
     given = {dest: value for dest, value in source_arguments.items() if value is not None}

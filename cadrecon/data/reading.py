@@ -67,6 +67,7 @@ from cadrecon.data.remote import (  # noqa: F401 - re-exported: the reader's err
     read_url,
 )
 from cadrecon.data.tar_stream import tar_members
+from cadrecon.io import load_npy
 
 log = logging.getLogger(__name__)
 
@@ -377,8 +378,16 @@ def decode_png_member(key: str, data: bytes) -> np.ndarray | None:
     return np.asarray(image if image.mode == "RGB" else image.convert("RGB"))
 
 
-# PNG frames by the fast path, arrays (numpy's reader: no pickle) and JSON by webdataset's own handlers
-MEMBER_DECODER = autodecode.Decoder([decode_png_member])
+def decode_npy_member(key: str, data: bytes) -> np.ndarray | None:
+    """webdataset decoder handler of a sample's ``.npy`` members: never unpickling, the header
+    checked against the member's size before anything is allocated (:func:`cadrecon.io.load_npy`)."""
+    if not key.endswith(".npy"):
+        return None
+    return load_npy(data)
+
+
+# PNG frames by the fast path, arrays by the header-checking reader, JSON by webdataset's handler
+MEMBER_DECODER = autodecode.Decoder([decode_png_member, decode_npy_member])
 
 
 def _check_sample_arrays(arrays: dict[str, np.ndarray], n_frames: int, where: str) -> None:

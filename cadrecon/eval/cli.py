@@ -13,6 +13,16 @@ from cadrecon.errors import check_output_dir, check_output_file, strict_json_val
 from cadrecon.io import write_atomic
 
 
+def _check_counts(points: int | None, workers: int, timeout: float) -> None:
+    """The numeric options of both protocols, before any work: ValueError naming the option."""
+    if points is not None and points < 1:
+        raise ValueError(f"--points must be at least 1 (points sampled per shape), got {points}")
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
+    if not timeout > 0:
+        raise ValueError(f"--timeout must be a positive number of seconds, got {timeout}")
+
+
 def deepcad(results: str, gt_pc: str | None = None, output: str | None = None, workers: int = 2,
             seed: int = 0, timeout: float = 60.0, points: int = N_POINTS_EVAL, strict: bool = False) -> dict[str, Any]:
     """DeepCAD's autoencoding protocol on a result folder of ``<id>_vec.h5`` files.
@@ -28,6 +38,7 @@ def deepcad(results: str, gt_pc: str | None = None, output: str | None = None, w
     """
     from cadrecon.eval.deepcad import evaluate_results, format_report
 
+    _check_counts(points=points, workers=workers, timeout=timeout)
     if output is not None:  # before the work: a mistyped -o must not cost the evaluation
         check_output_file(output, "-o file")
     report = evaluate_results(results, gt_pc, n_points=points, seed=seed, workers=workers, timeout_s=timeout,
@@ -65,6 +76,7 @@ def cadrille(results: str, gt_mesh: str, output: str | None = None, workers: int
     """
     from cadrecon.eval.cadrille import evaluate_cadrille, format_report
 
+    _check_counts(points=points, workers=workers, timeout=timeout)
     if output is not None:
         check_output_file(output, "-o file")
     report = evaluate_cadrille(results, gt_mesh, n_points=points, seed=seed, workers=workers, timeout_s=timeout,

@@ -127,12 +127,27 @@ def evenly_spaced(candidates: Sequence[int], count: int) -> list[int]:
     return [candidates[i] for i in positions]
 
 
+def _still_image_format(path: str) -> str | None:
+    """The format of a still image (PNG, JPEG, ...) that ``path`` holds whatever its name, which
+    ffmpeg would decode as a one-frame video; None for anything else (a video included)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            return image.format if getattr(image, "n_frames", 1) == 1 else None
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError):
+        return None
+
+
 def video_frame_count(path: str) -> int:
     """The number of frames ffmpeg decodes from ``path``."""
     import imageio_ffmpeg
 
     if not Path(path).is_file():
         raise ReconstructError(f"video {path}: no such file")
+    still = _still_image_format(path)
+    if still:
+        raise ReconstructError(f"video {path}: a still {still} image, not a video (give photos with --images)")
     try:
         count, _ = imageio_ffmpeg.count_frames_and_secs(path)
     except (RuntimeError, OSError, ValueError) as exc:

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from cadrecon.cad.cli import REPORT_NAME, find_sources
 from cadrecon.cad.deepcad_io import VECTOR_SUFFIXES, deepcad_id, id_file_name, read_vector_file
 from cadrecon.cad.errors import CadError
+from cadrecon.errors import batch_exit_status, check_output_dir
 from cadrecon.io import write_json_atomic
 
 
@@ -31,8 +31,7 @@ def previews(src: list[str], out: str, n: int = 16, size: int = 256) -> dict[str
         raise ValueError(f"need n >= 0 and size >= 16, got n={n}, size={size}")
     paths = find_sources(src, VECTOR_SUFFIXES)
     paths = paths[:n] if n else paths
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = check_output_dir(out)
     renderer = build_renderer("egl")
     report: dict[str, dict[str, object]] = {}
     for path in paths:
@@ -58,4 +57,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("-o", "--out", required=True, help="output folder")
     parser.add_argument("-n", type=int, default=16, help="the first N programs, 0 for all (default: %(default)s)")
     parser.add_argument("--size", type=int, default=256, help="pixels per view side (default: %(default)s)")
-    parser.set_defaults(run=previews)
+    # like cad build: 1 when no program was drawn (each one's reason in the report)
+    parser.set_defaults(run=previews, exit_status=batch_exit_status)
