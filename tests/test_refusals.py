@@ -327,3 +327,43 @@ def test_an_npy_header_claiming_terabytes_is_refused_by_its_header(tmp_path):
     with pytest.raises(ShardError, match=r"sample s/train-000000.tar:m000 cannot be decoded: member cad.npy: "
                                          r"ValueError: the .npy header claims shape"):
         decode_sample(raw)
+
+
+# ------------------------------------- 7. a bad rerun keeps the report and the folder in agreement
+@pytest.mark.timeout(120)
+def test_a_bad_rerun_of_cad_build_keeps_the_good_output_and_says_so(tmp_path, capsys):
+    import json
+
+    from test_data_values import program
+
+    source = tmp_path / "part.npy"
+    np.save(source, program().astype(np.int64))
+    out = tmp_path / "out"
+    argv = ["cad", "build", str(source), "-o", str(out), "--format", "stl", "--workers", "1"]
+    assert run_cli(argv, capsys)[0] == 0
+    built = json.loads((out / "report.json").read_text())["part"]
+    stl = (out / "part.stl").read_bytes()
+    assert built["status"] == "ok"
+
+    source.write_bytes(b"broken now")  # the same id, a file that no longer reads
+    code, err = run_cli(argv, capsys)
+    assert code == 1, err[-3000:]  # nothing of this run built
+    entry = json.loads((out / "report.json").read_text())["part"]
+    assert (out / "part.stl").read_bytes() == stl  # the good output stays...
+    assert entry["status"] == "ok" and entry["files"] == built["files"]  # ...and the report says it is there
+    assert entry["rerun"]["status"] == "failed" and "npy" in entry["rerun"]["reason"]
+
+
+def test_a_bad_rerun_of_cad_vectorize_keeps_the_good_output_and_says_so(deepcad_fixtures, tmp_path, capsys):
+    import json
+    import shutil
+
+    source = tmp_path / "0000" / "00000061.json"
+    source.parent.mkdir()
+    shutil.copy(deepcad_fixtures / "cad_json" / "0000" / "00000061.json", source)
+    out = tmp_path / "vec"
+    assert run_cli(["cad", "vectorize", str(source), "-o", str(out)], capsys)[0] == 0
+    source.write_text("{broken")
+    assert run_cli(["cad", "vectorize", str(source), "-o", str(out)], capsys)[0] == 1
+    entry = json.loads((out / "report.json").read_text())["0000/00000061"]
+    assert (out / "00000061.npy").is_file() and entry["status"] == "ok" and entry["rerun"]["status"] == "failed"

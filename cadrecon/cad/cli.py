@@ -90,6 +90,25 @@ def _write_report(out: Path, report: Report) -> None:
     write_json_atomic(out / REPORT_NAME, report, sort_keys=True)
 
 
+def _with_earlier(earlier: Report, report: Report, outputs) -> Report:
+    """What report.json holds after a rerun: ``earlier``'s entries with this run's over them,
+    except where this run could not rebuild an id whose earlier output is still in the folder
+    (``outputs(id, entry)``: its files). That output is kept, never deleted, so its earlier entry
+    stays, the failed attempt recorded under ``rerun``: the report says what the folder holds."""
+    merged = {**earlier, **report}
+    for data_id, entry in report.items():
+        before = earlier.get(data_id)
+        if entry.get("status") in ("ok", "invalid") or not isinstance(before, dict) \
+                or before.get("status") not in ("ok", "invalid"):
+            continue
+        kept = outputs(data_id, before)
+        if kept and all(Path(file).is_file() for file in kept):
+            merged[data_id] = {**{k: v for k, v in before.items() if k != "rerun"},
+                               "rerun": {"status": entry.get("status"), "reason": entry.get("reason"),
+                                         "output": "the earlier output is kept"}}
+    return merged
+
+
 def _summary(report: Report) -> str:
     counts: dict[str, int] = {}
     for entry in report.values():
@@ -122,7 +141,7 @@ def vectorize(src: list[str], out: str) -> Report:
         np.save(out_dir / f"{name}.npy", vec)
         written[name] = str(path)
         report[data_id] = _entry("ok", rows=len(vec))
-    _write_report(out_dir, {**earlier, **report})
+    _write_report(out_dir, _with_earlier(earlier, report, lambda i, _: [out_dir / f"{id_file_name(i)}.npy"]))
     print(f"vectorize: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
     return report
 
@@ -186,6 +205,7 @@ def build(src: list[str], out: str, format: str = "step,stl,ply", points: int = 
     if points < 0:
         raise ValueError(f"points must be >= 0, got {points}")
     out_dir = check_output_dir(out)
+    earlier = _earlier_report(out_dir)  # a rerun adds to it (README), before any work
     job = BuildJob(n_points=points, seed=seed, formats=formats, out_dir=str(out_dir), require_valid=False,
                    convert=read_program)
 
@@ -215,7 +235,9 @@ def build(src: list[str], out: str, format: str = "step,stl,ply", points: int = 
                 files.append(str(points_path))
             report[ids[name]] = _entry("ok" if summary.reason is None else "invalid", summary.reason,
                                        n_solids=summary.n_solids, valid=summary.valid, files=files)
-    _write_report(out_dir, report)
+    # an earlier entry's files, found in the folder by name (the run may have named it relatively)
+    files = lambda _, entry: [out_dir / Path(str(f)).name for f in entry.get("files") or []]  # noqa: E731
+    _write_report(out_dir, _with_earlier(earlier, report, files))
     print(f"build: {_summary(report)} -> {out_dir / REPORT_NAME}", file=sys.stderr)
     return report
 
