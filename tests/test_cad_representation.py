@@ -9,12 +9,12 @@ import pickle
 import numpy as np
 import pytest
 from conftest import DEEPCAD, requires_deepcad
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from cadrecon.cad import constants as C
-from cadrecon.cad.curves import Arc, Line
+from cadrecon.cad.curves import Arc, Circle, Line, cross2
 from cadrecon.cad.deepcad_io import read_cad_json
 from cadrecon.cad.errors import CadError, EmptyProgram, InvalidVector, LimitExceeded, MalformedSource, UnsupportedEntity
 from cadrecon.cad.geometry import ArcGeom, CircleGeom, LineGeom
@@ -513,6 +513,32 @@ def simple_program(seed: int) -> np.ndarray:
     return np.array(rows + [EOS])
 
 
+def turn_at_start(loop: Loop) -> float:
+    """DeepCAD's orientation test of a loop (``Loop.reorder``): the cross product of the last
+    curve's end direction and the first curve's start direction; the loop is reversed if <= 0."""
+    return float(cross2(loop.curves[-1].direction(from_start=False), loop.curves[0].direction()))
+
+
+def reversed_loop_rows(rows: np.ndarray) -> np.ndarray:
+    """The curve rows of a loop without circles (SOL excluded), traversed the other way from the
+    same start point: curve j (from end point j-1 to end point j) becomes curve n-1-j, from end
+    point j to end point j-1, with its arc flag flipped."""
+    out = rows[::-1].copy()
+    out[:, 1:3] = np.roll(rows[:, 1:3], 1, axis=0)[::-1]
+    arcs = out[:, 0] == C.ARC_IDX
+    out[arcs, 4] = 1 - out[arcs, 4]
+    return out
+
+
+# Decoding is idempotent except on a loop whose orientation test ties (turn_at_start == 0 at the
+# leftmost start vertex: collinear directions there, e.g. a zero-area loop of collinear points). DeepCAD
+# reverses a loop when the test is <= 0, and a reversed tied loop ties again, so each decoding
+# reverses it once more: its canonical form alternates between the two orientations, in
+# DeepCAD's own cadlib (f7b3507) as in cadrecon, and cadrecon keeps that for DeepCAD's codes.
+# The property: decoding a canonical vector gives it back, except that tied loops (only those)
+# may come back reversed. Seed 19754: a loop (116, 100) -> (117, 100) -> (118, 100) whose rows
+# come back as 117, 118, 116 after 118, 117, 116.
+@example(seed=19754)
 @settings(max_examples=300, deadline=None)
 @given(st.integers(0, 2 ** 32 - 1))
 def test_decoding_canonicalizes_simple_programs_idempotently(seed):
@@ -521,7 +547,22 @@ def test_decoding_canonicalizes_simple_programs_idempotently(seed):
         canonical = CADSequence.from_vector(vec).to_vector()
     except LimitExceeded:
         return
-    np.testing.assert_array_equal(CADSequence.from_vector(canonical).to_vector(), canonical)
+    decoded = CADSequence.from_vector(canonical)
+    again = decoded.to_vector()
+    assert again.shape == canonical.shape
+    expected, row = canonical.copy(), 0
+    for extrude in decoded.extrudes:
+        for loop in extrude.profile.loops:
+            first, end = row + 1, row + 1 + len(loop.curves)  # after the loop's SOL
+            if not np.array_equal(again[first:end], canonical[first:end]):
+                assert len(loop.curves) > 1 and not any(isinstance(c, Circle) for c in loop.curves)
+                scale = np.linalg.norm(loop.curves[-1].direction(from_start=False)) * np.linalg.norm(
+                    loop.curves[0].direction())
+                assert abs(turn_at_start(loop)) <= 1e-9 * scale, "an untied loop changed orientation"
+                expected[first:end] = reversed_loop_rows(canonical[first:end])
+            row = end
+        row += 1  # the Ext row
+    np.testing.assert_array_equal(again, expected)
 
 
 @requires_deepcad

@@ -10,7 +10,9 @@ DeepCAD's names map as ``normalize`` -> :meth:`normalized`, ``numericalize`` -> 
 ``denumericalize`` -> done inside :meth:`to_geometry`. Decoding (``from_vector``) puts curves and
 loops in DeepCAD's canonical order, as DeepCAD's decoder does, so ``from_vector(v).to_vector()``
 is the identity exactly on canonical vectors (those DeepCAD's encoder can produce) and
-canonicalizes any other valid vector.
+canonicalizes any other valid vector. One exception, DeepCAD's too: a loop whose orientation test
+ties (a zero cross product at its start vertex, e.g. a zero-area loop of collinear points) is
+reversed by every decoding, so its rows alternate between the two orientations (``sketch._canonical_curve_order``).
 """
 
 from __future__ import annotations

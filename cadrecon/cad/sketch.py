@@ -48,7 +48,9 @@ def _canonical_curve_order(curves: Sequence[Curve]) -> list[Curve]:
             first = i
             sx, sy = curves[i].start
     curves = curves[first:] + curves[:first]
-    # Mostly counter-clockwise: judged on the turn from the last curve into the first.
+    # Mostly counter-clockwise: judged on the turn from the last curve into the first. A tie (0:
+    # collinear directions at the start vertex, e.g. a zero-area loop) reverses the loop, and the reversed
+    # loop ties again, so each decoding flips it: not idempotent there, exactly as DeepCAD.
     if isinstance(curves[0], Circle) or isinstance(curves[-1], Circle):
         return curves
     if cross2(curves[-1].direction(from_start=False), curves[0].direction()) <= 0:
