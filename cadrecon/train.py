@@ -136,7 +136,9 @@ class CadReconCLI(LightningCLI):
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
         if not ckpt_path:
             return
-        hparams = dict(read_checkpoint_file(ckpt_path, mmap=True).get("hyper_parameters") or {})
+        checkpoint = read_checkpoint_file(ckpt_path, mmap=True)
+        check_lightning_keys(ckpt_path, checkpoint)
+        hparams = dict(checkpoint.get("hyper_parameters") or {})
         hparams.pop("_instantiator", None)
         if not hparams:
             return
@@ -153,7 +155,8 @@ class CadReconCLI(LightningCLI):
         registry name, a bad argument) is a :class:`ConfigError` naming the key where it can."""
         try:
             super().instantiate_classes()
-        except (KeyError, TypeError, ValueError) as error:
+        # what a constructor raises for a value it cannot use (a negative size: RuntimeError)
+        except (KeyError, TypeError, ValueError, RuntimeError, ArithmeticError, IndexError) as error:
             if isinstance(error, (CheckpointFileError, ConfigError)):
                 raise
             what = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
@@ -169,7 +172,8 @@ class CadReconCLI(LightningCLI):
         keys = [key for key, value in items if isinstance(value, str) and value in quoted] \
             or [key for key, _ in items if key.rsplit(".", 1)[-1] in quoted]
         if len(keys) != 1:
-            return what
+            files = ", ".join(_config_files(self._argv)) or "the command line"
+            return f"{files}: the configured classes cannot be built: {what}"
         return f"{config_source(self._argv, keys[0])}: {keys[0]}: {what}"
 
     def _check_against_model(self, ckpt_path: str | None, resume: bool = False) -> None:

@@ -330,3 +330,266 @@ def test_fuzz_result_folders(deepcad_fixtures, tmp_path):
 
     accepted = check_every(inputs(), evaluate, (ResultFolderError, CadError), valid)
     assert 0 < accepted < N_INPUTS
+
+
+# ------------------------------------------------- DeepCAD result arrays of every shape (issue 23)
+@pytest.mark.timeout(120)
+def test_fuzz_result_arrays_of_every_shape(tmp_path):
+    """out_vec / gt_vec of random rank, rows (up to 200,000, and a lazily allocated 10^9),
+    columns and dtype: refused from the header, or read as an in-range (N <= 60, 17) program."""
+    from test_data_values import program
+
+    from cadrecon.cad.constants import MAX_TOTAL_LEN
+    from cadrecon.cad.deepcad_io import read_result
+
+    rng = np.random.default_rng(23)
+    dtypes = [np.int8, np.int16, np.int64, np.uint8, np.float32, np.float64, np.bool_]
+
+    def inputs():
+        for index in range(N_INPUTS):
+            path = tmp_path / f"{index:08d}_vec.h5"
+            with h5py.File(path, "w") as fp:
+                for name in ("out_vec", "gt_vec"):
+                    rank = int(rng.choice([0, 1, 2, 2, 2, 2, 2, 2, 3]))
+                    rows = int(rng.choice([0, 1, 5, 59, 60, 61, 200, 200_000]))
+                    columns = int(rng.choice([0, 1, 16, 17, 17, 17, 17, 17, 18, 40]))
+                    shape = {0: (), 1: (rows,), 2: (rows, columns), 3: (rows, columns, 2)}[rank]
+                    if rng.random() < 0.05:  # claims 10^9 rows, stores none (HDF5 allocates lazily)
+                        fp.create_dataset(name, shape=(10 ** 9, 17), dtype=np.int64)
+                        continue
+                    if rng.random() < 0.5:  # codes that may be a program, or any numbers
+                        values = np.resize(program(), shape) if shape else np.int64(3)
+                    else:
+                        values = rng.integers(-3, 300, size=shape)
+                    dtype = np.int64 if rng.random() < 0.5 else rng.choice(dtypes)
+                    fp.create_dataset(name, data=np.asarray(values).astype(dtype))
+            yield path
+
+    def valid(arrays):
+        for array in arrays:
+            assert array.dtype == np.int64 and array.ndim == 2 and array.shape[1] == 17
+            assert len(array) <= MAX_TOTAL_LEN
+            assert ((array[:, 0] >= 0) & (array[:, 0] < N_COMMANDS)).all()
+            assert ((array[:, 1:] >= PAD_VAL) & (array[:, 1:] < ARGS_DIM)).all()
+
+    accepted = check_every(inputs(), read_result, (CadError,), valid)
+    assert 0 < accepted < N_INPUTS
+
+
+# ------------------------------------------------------- frames of mixed sizes in shards (issue 23)
+@pytest.mark.timeout(120)
+def test_fuzz_frames_of_mixed_sizes_in_a_sample():
+    """Frames (and depth maps) of random sizes and modes inside one sample: an error naming the
+    shard, sample and member, or frames that all have one size."""
+    from PIL import Image
+    from test_data_values import sample_members
+
+    from cadrecon.data.reading import ShardError, decode_sample
+
+    rng = np.random.default_rng(24)
+    base = dict(sample_members(0, with_depth=True))
+
+    def picture(mode: str, height: int, width: int) -> bytes:
+        import io
+
+        out = io.BytesIO()
+        if mode == "I;16":
+            Image.fromarray(rng.integers(0, 60000, (height, width)).astype(np.uint16)).save(out, format="PNG")
+        else:
+            array = rng.integers(0, 255, (height, width, len(mode)), dtype=np.uint8)
+            Image.fromarray(array[..., 0] if mode == "L" else array, mode=mode).save(out, format="PNG")
+        return out.getvalue()
+
+    def inputs():
+        for index in range(N_INPUTS // 2):
+            raw = {**base, "__url__": f"shards/train-{index:06d}.tar", "__key__": f"m{index:03d}"}
+            for _ in range(int(rng.integers(1, 4))):
+                frame = int(rng.integers(0, 4))
+                size = (int(rng.choice([1, 27, 28, 29, 64])), int(rng.choice([1, 27, 28, 29, 64])))
+                if rng.random() < 0.7:
+                    raw[f"{frame:03d}.png"] = picture(str(rng.choice(["RGB", "RGBA", "L"])), *size)
+                else:
+                    raw[f"{frame:03d}.depth.png"] = picture("I;16", *size)
+            yield raw
+
+    def decode(raw):
+        try:
+            return decode_sample(raw, frames=sorted(set(rng.integers(0, 4, size=3).tolist())))
+        except ShardError as error:
+            assert raw["__url__"] in str(error) and raw["__key__"] in str(error)
+            raise
+
+    def valid(sample):
+        assert sample.images.dtype == np.uint8 and sample.images.ndim == 4 and sample.images.shape[-1] == 3
+        if sample.depths is not None:
+            assert sample.depths.shape == sample.images.shape[:3]
+
+    accepted = check_every(inputs(), decode, (ShardError,), valid)
+    assert 0 < accepted < N_INPUTS // 2
+
+
+# ------------------------------------------------ pipe: sources with a stalled command (issue 23)
+@pytest.mark.timeout(120)
+def test_fuzz_pipe_sources_that_stall(tmp_path):
+    """A ``pipe:`` command that sends a random prefix of the manifest or a shard and then stalls:
+    an error naming the command and the timeout, within a bounded time; never a hang."""
+    import time
+
+    from test_data_values import datamodule, sample_members, write_dataset
+
+    from cadrecon.data.reading import ShardError
+
+    shards = write_dataset(tmp_path / "shards", {"train": [sample_members(0), sample_members(1)],
+                                                 "test": [sample_members(2)]})
+    rng = random.Random(25)
+    sizes = {name: (shards / name).stat().st_size for name in ("manifest.json", "test-000000.tar")}
+    for case in range(12):
+        victim = rng.choice(sorted(sizes))
+        cut = rng.randint(0, sizes[victim] - 1)
+        script = tmp_path / f"stall{case}.sh"  # every file whole, except the victim: cut, then a stall
+        script.write_text(f'case "$1" in *{victim}) head -c {cut} "$1"; exec sleep 60;; *) cat "$1";; esac\n')
+        started = time.monotonic()
+        stalled = r"(sent nothing for|did not end within) 0.2 s \(--data.remote_timeout=0.2\)"
+        with pytest.raises(ShardError, match=stalled) as caught:
+            for _ in datamodule(f"pipe:sh {script} {shards}", remote_timeout=0.2).test_dataloader():
+                pass
+        assert f"sh {script} {shards}/{victim}" in str(caught.value)
+        assert time.monotonic() - started < 15
+
+
+# ----------------------------------------- checkpoints given to the Lightning commands (issue 23)
+def mutated_checkpoints(checkpoint: dict, data: bytes, seed: int, count: int):
+    """(bytes or a dict to torch.save) mutants of a checkpoint: cut, bytes flipped or zeroed, a
+    top-level or state_dict entry replaced, deleted or made non-finite or of another shape."""
+    import torch
+
+    rng = random.Random(seed)
+    bad = [None, 0, -1, "x", [], {}, [1, 2], {"x": 1}, 1e300, True, torch.zeros(3)]
+    for _ in range(count):
+        kind = rng.randrange(6)
+        if kind == 0:
+            yield data[: rng.randrange(len(data))]
+        elif kind == 1:
+            mutant = bytearray(data)
+            for _ in range(rng.randint(1, 8)):
+                mutant[rng.randrange(len(mutant))] = rng.randrange(256)
+            yield bytes(mutant)
+        elif kind == 2:
+            start = rng.randrange(len(data))
+            yield data[:start] + bytes(min(4096, len(data) - start)) + data[start + 4096:]
+        else:
+            mutant = copy.copy(checkpoint)
+            state = dict(mutant["state_dict"])
+            key = rng.choice(sorted(state))
+            if kind == 3:
+                top = rng.choice(sorted(mutant))
+                if rng.random() < 0.5:
+                    del mutant[top]
+                else:
+                    mutant[top] = rng.choice(bad)
+            elif kind == 4:
+                state[key] = rng.choice([torch.full_like(state[key], float(rng.choice(["nan", "inf"]))),
+                                         torch.zeros(7), rng.choice(bad)])
+            else:
+                loops = copy.deepcopy(mutant["loops"])
+                loop = loops[rng.choice(sorted(loops))]
+                loop[rng.choice(sorted(loop))] = rng.choice(bad)
+                mutant["loops"] = loops
+            mutant["state_dict"] = state
+            yield mutant
+
+
+@pytest.mark.timeout(300)
+def test_fuzz_checkpoints_given_to_the_lightning_commands(tmp_path, capsys, monkeypatch):
+    """Each mutant through ``cadrecon test|validate|fit --ckpt_path``: exit 2 with one
+    ``cadrecon CMD: error:`` line naming the checkpoint (or, for one that is still usable, the
+    missing shards), no traceback, no usage, no torch advice; a payload never runs."""
+    import torch
+    from test_refusals import CONFIGS, run_cli
+
+    from cadrecon.train import run_lightning_cli
+
+    monkeypatch.chdir(tmp_path)
+    cli = run_lightning_cli([*CONFIGS, f"--data.root={tmp_path}", "--trainer.logger=false",
+                             f"--trainer.default_root_dir={tmp_path}"], run=False)
+    loops = {name: getattr(cli.trainer, name).state_dict()
+             for name in ("fit_loop", "validate_loop", "test_loop", "predict_loop")}
+    checkpoint = {"state_dict": cli.model.state_dict(), "global_step": 4, "epoch": 0, "loops": loops,
+                  "optimizer_states": [], "lr_schedulers": [], "callbacks": {}, "pytorch-lightning_version": "2.6.6",
+                  "hyper_parameters": dict(cli.model.hparams)}
+    good = tmp_path / "good.ckpt"
+    torch.save(checkpoint, good)
+    commands = ["test", "validate", "fit"]
+    for number, mutant in enumerate(mutated_checkpoints(checkpoint, good.read_bytes(), seed=26, count=24)):
+        path = tmp_path / f"mutant{number}.ckpt"
+        if isinstance(mutant, bytes):
+            path.write_bytes(mutant)
+        else:
+            torch.save(mutant, path)
+        command = commands[number % len(commands)]
+        try:
+            main_code, err = run_cli([command, *CONFIGS, f"--data.root={tmp_path / 'no-shards'}",
+                                      "--trainer.logger=false", f"--trainer.default_root_dir={tmp_path / 'run'}",
+                                      f"--ckpt_path={path}"], capsys)
+        except Exception as error:  # noqa: BLE001 - this is what the test is for
+            raise AssertionError(f"mutant {number} ({command}) raised {type(error).__name__}: {error}") from error
+        lines = [line for line in err.splitlines() if line.startswith(f"cadrecon {command}: error: ")]
+        assert main_code == 2 and len(lines) == 1, (number, command, err[-3000:])
+        assert "Traceback" not in err and "usage:" not in err and "weights_only=False" not in err, (number, err[-3000:])
+        assert str(path) in lines[0] or "no-shards" in lines[0], (number, lines[0])
+
+
+# --------------------------------------------------------------------- config files (issue 23)
+# values a config key may be given that build no model too large for a test machine
+CONFIG_VALUES: list[Any] = [float("nan"), float("inf"), -1, 0, "x", "", "nope", None, True, [], {}, [1, 2],
+                            {"x": 1}, 0.5, 3, [[[[[]]]]]]
+
+
+@pytest.mark.timeout(300)
+def test_fuzz_config_files(tmp_path, capsys, monkeypatch):
+    """Mutants of the tests' tiny config (values replaced, keys deleted, text bytes flipped) on top
+    of configs/quickstart.yaml through ``cadrecon fit``: exit 2 with one ``cadrecon fit: error:``
+    line and no traceback or usage (the shards are missing, so a config that is good stops there)."""
+    import yaml
+    from conftest import ROOT
+    from test_refusals import run_cli
+
+    monkeypatch.chdir(tmp_path)
+    document = yaml.safe_load((ROOT / "tests" / "configs" / "tiny.yaml").read_text())
+    rng = random.Random(27)
+    mutants = []
+    for mutant in mutated_documents(document, seed=27, count=16):
+        for path in rng.sample(_leaves(mutant), k=min(2, len(_leaves(mutant)))):
+            if path and rng.random() < 0.5:
+                try:
+                    mutant = _set(mutant, path, copy.deepcopy(rng.choice(CONFIG_VALUES)))
+                except (KeyError, IndexError, TypeError):
+                    pass
+        mutants.append(yaml.safe_dump(_bounded(mutant)))
+    text = (ROOT / "tests" / "configs" / "tiny.yaml").read_text()
+    for _ in range(8):
+        chars = list(text)
+        for _ in range(rng.randint(1, 4)):
+            chars[rng.randrange(len(chars))] = rng.choice(":-[]{}!&*#|>'\"\t\n x9")
+        mutants.append("".join(chars))
+    for number, content in enumerate(mutants):
+        config = tmp_path / f"mutant{number}.yaml"
+        config.write_text(content)
+        code, err = run_cli(["fit", "-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(config),
+                             f"--data.root={tmp_path / 'no-shards'}", "--trainer.logger=false",
+                             f"--trainer.default_root_dir={tmp_path / 'run'}"], capsys)
+        lines = [line for line in err.splitlines() if line.startswith("cadrecon fit: error: ")]
+        assert code == 2 and len(lines) == 1, (number, content, err[-3000:])
+        assert "Traceback" not in err and "usage:" not in err, (number, content, err[-3000:])
+
+
+def _bounded(node: Any) -> Any:
+    """A mutated config with every number of the sizes the model is built at kept small, so that no
+    mutant asks for gigabytes (the fuzz is about refusals, not memory)."""
+    if isinstance(node, dict):
+        return {k: _bounded(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_bounded(v) for v in node]
+    if isinstance(node, (int, float)) and not isinstance(node, bool) and math.isfinite(node) and abs(node) > 256:
+        return 256
+    return node

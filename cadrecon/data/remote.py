@@ -132,7 +132,8 @@ def _stream_failure(stream: Any, wait_s: float | None = None) -> str | None:
     try:
         status = stream.proc.wait(stream.timeout if wait_s is None else wait_s)
     except subprocess.TimeoutExpired:
-        return None if wait_s is not None else f"the command did not end within {stream.timeout:g} s"
+        return None if wait_s is not None else \
+            f"the command did not end within {stream.timeout:g} s (--data.remote_timeout={stream.timeout:g})"
     if status in stream.ignore_status:
         return None
     said = ""

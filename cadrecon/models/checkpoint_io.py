@@ -97,14 +97,27 @@ LIGHTNING_KEYS = ("pytorch-lightning_version",)  # every restore by a Trainer re
 RESUME_KEYS = ("epoch", "global_step", "loops", "optimizer_states", "lr_schedulers")  # and a resumed fit these
 
 
+# the kind of value each key of a Lightning checkpoint holds, where it is there
+KEY_KINDS: dict[str, tuple[type, ...]] = {
+    "pytorch-lightning_version": (str,), "epoch": (int,), "global_step": (int,), "loops": (dict,),
+    "optimizer_states": (list, tuple), "lr_schedulers": (list, tuple), "callbacks": (dict,),
+    "hyper_parameters": (dict,), "datamodule_hyper_parameters": (dict,)}
+
+
 def check_lightning_keys(path: str | Path, checkpoint: Mapping[str, Any], resume: bool = False) -> None:
-    """``checkpoint`` holds what a Trainer restores (with ``resume``: what ``fit`` resumes from);
-    CheckpointFileError naming the file and the first key it lacks otherwise."""
+    """``checkpoint`` holds what a Trainer restores (with ``resume``: what ``fit`` resumes from),
+    each key the kind of value Lightning reads; CheckpointFileError naming the file and the first
+    key that is missing or of another kind otherwise."""
     for key in LIGHTNING_KEYS + (RESUME_KEYS if resume else ()):
         if key not in checkpoint:
             what = "a checkpoint fit can resume from" if key in RESUME_KEYS else "a Lightning checkpoint"
             raise CheckpointFileError(f"{path}: not {what} (no {key!r}; saved with save_weights_only, "
                                       f"or not by Lightning?)")
+    for key, kinds in KEY_KINDS.items():
+        value = checkpoint.get(key)
+        if key in checkpoint and (not isinstance(value, kinds) or isinstance(value, bool)):
+            raise CheckpointFileError(f"{path}: not a Lightning checkpoint ({key!r} is a {type(value).__name__}, "
+                                      f"not a {' or '.join(kind.__name__ for kind in kinds)})")
 
 
 def structure_mismatch(expected: Any, given: Any, where: str) -> str | None:
