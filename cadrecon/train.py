@@ -101,6 +101,9 @@ def resume_checkpoint(trainer: Trainer) -> str | None:
     return None if found is None else str(found)
 
 
+LIGHTNING_CKPT_NAMES = ("last", "best", "hpc")  # --ckpt_path values that name no file
+
+
 class CadReconCLI(LightningCLI):
     """LightningCLI with the callbacks every run needs, configurable under their own keys, and
     the checkpoint policy of the module doc."""
@@ -134,8 +137,8 @@ class CadReconCLI(LightningCLI):
         is one line naming it, before anything is built."""
         subcommand = self.config.get("subcommand")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
-        if not ckpt_path:
-            return
+        if not ckpt_path or ckpt_path in LIGHTNING_CKPT_NAMES or str(ckpt_path).startswith("registry"):
+            return  # none, or one of the names Lightning resolves itself
         checkpoint = read_checkpoint_file(ckpt_path, mmap=True)
         check_lightning_keys(ckpt_path, checkpoint)
         hparams = dict(checkpoint.get("hyper_parameters") or {})
@@ -164,7 +167,7 @@ class CadReconCLI(LightningCLI):
 
     def _locate_value(self, what: str) -> str:
         """``<file>: <key>: <what>`` for a refused value that ``what`` quotes (``'nope'``) and
-        one key of the config holds; ``what`` alone otherwise."""
+        one key of the config holds; otherwise ``<the config files>: ... <what>``."""
         quoted = set(re.findall(r"'([^']+)'", what))
         config = self.config.get(self.subcommand) if self.subcommand else self.config
         items = _flat_items(config.as_dict() if hasattr(config, "as_dict") else dict(config))
