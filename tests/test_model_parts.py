@@ -301,7 +301,18 @@ def test_every_loss_head_takes_named_inputs_and_returns_a_differentiable_total(n
 
 def build_aggregator(name: str) -> nn.Module:
     torch.manual_seed(0)
-    return AGGREGATORS.build(name, in_channels=16, latent_dim=8, channels=(12, 10))
+    pooled = {"channels": (12, 10)} if AGGREGATORS.get(name).output == "latent" else {}
+    return AGGREGATORS.build(name, in_channels=16, latent_dim=8, **pooled)
+
+
+def decoder_input(out, views: int) -> torch.Tensor:
+    """What the decoder reads of an aggregator's output, per view: (B, S, ...) with padded views
+    zeroed; a pooled latent is the same for every view."""
+    if out.tokens is None:
+        return out.latent[:, None].expand(-1, views, -1)
+    tokens = out.tokens.unflatten(1, (views, -1))  # (B, S, g*g, d)
+    valid = torch.isfinite(out.token_bias.unflatten(1, (views, -1)))[..., None]
+    return torch.where(valid, tokens, torch.zeros_like(tokens))
 
 
 @pytest.mark.parametrize("name", AGGREGATORS.names())
@@ -311,7 +322,12 @@ def test_padded_views_change_nothing(name: str) -> None:
     mask = torch.tensor([[True, True, True], [True, True, False]])
     reference = build_aggregator(name).train()
     out = reference(features, mask)
-    assert out.latent.shape == (2, 8) and out.view_weights.shape == (2, 3)
+    assert out.view_weights.shape == (2, 3)
+    if out.tokens is None:
+        assert out.latent.shape == (2, 8)
+    else:  # one token per patch of each view, its bias -inf on padded views only
+        assert out.latent is None and out.tokens.shape == (2, 3 * 5 * 4, 8)
+        assert torch.isinf(out.token_bias[1, 2 * 20:]).all() and torch.isfinite(out.token_bias[:, :2 * 20]).all()
     torch.testing.assert_close(out.view_weights.sum(1), torch.ones(2))
     assert out.view_weights[1, 2].item() == 0.0
     # one more padded view full of garbage, and garbage in the padded slot: z, weights and the
@@ -320,7 +336,7 @@ def test_padded_views_change_nothing(name: str) -> None:
     garbage[1, 2] = 1e3
     padded_model = build_aggregator(name).train()
     again = padded_model(garbage, torch.cat([mask, torch.zeros(2, 1, dtype=torch.bool)], 1))
-    torch.testing.assert_close(again.latent, out.latent)
+    torch.testing.assert_close(decoder_input(again, 4)[:, :3], decoder_input(out, 3))
     torch.testing.assert_close(again.view_weights[:, :3], out.view_weights)
     for a, b in zip(reference.buffers(), padded_model.buffers()):
         torch.testing.assert_close(a, b)
@@ -335,11 +351,11 @@ def test_aggregators_are_invariant_to_view_order(name: str) -> None:
     out = model(features, mask)
     order = torch.tensor([2, 0, 1, 3])
     permuted = model(features[:, order], mask[:, order])
-    torch.testing.assert_close(permuted.latent, out.latent, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(decoder_input(permuted, 4), decoder_input(out, 4)[:, order], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(permuted.view_weights, out.view_weights[:, order], atol=1e-6, rtol=0)
     model.eval()
     out = model(features, mask)
-    out.latent.sum().backward()
+    (out.latent if out.tokens is None else out.tokens * out.token_bias.exp()[..., None]).sum().backward()
     assert all(p.grad is not None for p in model.parameters())
 
 

@@ -14,6 +14,15 @@ ablation (attention vs mean vs max) changes nothing else:
 Padded views (``view_mask`` False) never enter the conv encoder: the valid views are gathered
 first, so they cannot change z, and BatchNorm's batch statistics (and running statistics) come
 from valid views only. View weights are 0 on padded views.
+
+Beyond the paper, ``tokens`` keeps the views spatial: it hands the decoder every view's patch
+grid (average-pooled to ``grid`` x ``grid``) as a set of d_z-wide tokens, each tagged with its
+place in the grid, instead of one pooled vector. A pooled vector loses where in each image the
+part's features are, and so its proportions: a ridge probe of a part's side ratio from the
+patch features errs 0.247 pooled per view (as the training median: nothing) and 0.178 on the
+8 x 8 grid (benchmarks/probe_features.py). Its view weights are an attention score per view,
+as ``attention``'s, and they scale the view's tokens' share of the decoder's attention (a
+log-weight added to their attention logits), so the weights shown are the weights used.
 """
 
 from __future__ import annotations
@@ -31,8 +40,10 @@ AGGREGATORS: Registry[nn.Module] = Registry("aggregator")
 
 
 class Aggregated(NamedTuple):
-    latent: Tensor  # (B, d_z)
+    latent: Tensor | None  # (B, d_z): one vector per sample (pooled aggregators), else None
     view_weights: Tensor  # (B, S), sums to 1 over the valid views, 0 on padded views
+    tokens: Tensor | None = None  # (B, M, d_z): a token set per sample (``tokens``), else None
+    token_bias: Tensor | None = None  # (B, M): added to the decoder's attention logits (-inf: padded)
 
 
 class ViewEncoder(nn.Module):
@@ -59,7 +70,9 @@ class ViewEncoder(nn.Module):
 
 
 class ViewAggregator(nn.Module, ABC):
-    """Base of the registered aggregators; subclasses define :meth:`pool`."""
+    """Base of the pooled aggregators; subclasses define :meth:`pool`."""
+
+    output = "latent"  # one vector per sample (``Aggregated.latent``)
 
     def __init__(self, in_channels: int = 2048, latent_dim: int = 256, channels: Sequence[int] = (512, 256),
                  kernel_size: int = 3, stride: int = 2, pooled_grid: int = 1) -> None:
@@ -128,3 +141,46 @@ class MaxAggregator(ViewAggregator):
         fused, winner = views.masked_fill(~view_mask[..., None], float("-inf")).max(dim=1)  # (B, d_v)
         shares = nn.functional.one_hot(winner, views.shape[1]).to(views.dtype).mean(1)  # (B, S)
         return fused, shares
+
+
+@AGGREGATORS.register("tokens")
+class TokenSetAggregator(nn.Module):
+    """Per-view patch grids -> a token set for the decoder (module doc).
+
+    features (B, S, h, w, C_in) -> tokens (B, S * g * g, d_z): average-pooled to ``grid`` x
+    ``grid`` (None: the backbone's own grid), projected to d_z, plus a learned embedding of the
+    grid cell. Padded views' tokens get bias -inf, so the decoder never reads them.
+    """
+
+    output = "tokens"
+
+    def __init__(self, in_channels: int = 2048, latent_dim: int = 256, grid: int | None = None,
+                 score_hidden: int = 128, max_grid: int = 64) -> None:
+        super().__init__()
+        if grid is not None and not 1 <= grid <= max_grid:
+            raise ValueError(f"tokens aggregator: grid must be in 1..{max_grid} or None, got {grid}")
+        self.grid = grid
+        self.norm = nn.LayerNorm(in_channels)
+        self.project = nn.Linear(in_channels, latent_dim)
+        self.cell = nn.Parameter(torch.zeros(max_grid, max_grid, latent_dim).normal_(std=0.02))
+        self.score = nn.Sequential(nn.Linear(latent_dim, score_hidden), nn.Tanh(), nn.Linear(score_hidden, 1))
+
+    def forward(self, features: Tensor, view_mask: Tensor | None = None) -> Aggregated:
+        if features.dim() != 5:
+            raise ValueError(f"features must be (B, S, h, w, C), got {tuple(features.shape)}")
+        batch, views, height, width, channels = features.shape
+        if view_mask is None:
+            view_mask = torch.ones((batch, views), dtype=torch.bool, device=features.device)
+        if not bool(view_mask.any(1).all()):
+            raise ValueError("every sample needs at least one valid view (a row of view_mask is all False)")
+        if self.grid is not None and (self.grid, self.grid) != (height, width):
+            pooled = nn.functional.adaptive_avg_pool2d(features.flatten(0, 1).permute(0, 3, 1, 2), self.grid)
+            features = pooled.permute(0, 2, 3, 1).unflatten(0, (batch, views))
+            height = width = self.grid
+        if height > self.cell.shape[0] or width > self.cell.shape[1]:
+            raise ValueError(f"tokens aggregator: a {height} x {width} grid exceeds max_grid {self.cell.shape[0]}")
+        tokens = self.project(self.norm(features)) + self.cell[:height, :width]  # (B, S, g, g, d_z)
+        weights = _masked_softmax(self.score(tokens.mean((2, 3))).squeeze(-1), view_mask)  # (B, S)
+        bias = torch.log(weights.clamp(min=torch.finfo(weights.dtype).tiny))
+        bias = bias.masked_fill(~view_mask, float("-inf"))[:, :, None].expand(-1, -1, height * width)
+        return Aggregated(None, weights, tokens.flatten(1, 3), bias.flatten(1))

@@ -14,6 +14,14 @@ Both sides speak one 9-d pose encoding, :func:`camera_pose_encoding`:
   ``cadrecon.render.pose_encoding`` (VGGT's ``absT_quaR_FoV``: FoV height first, although the
   paper writes ``[FOV_w, FOV_h]``). The FoVs carry the intrinsics relative to the image size.
 
+Beyond the paper's one token per view, :class:`CameraRayEmbedding` puts the geometry where the
+decoder reads it: every patch token gets an embedding of its pixel's ray (Plücker coordinates
+d, c x d in the reference frame), and the sample gets one token of the rig: the point all
+views look at (least-squares meeting point of their optical axes) and the mean distance to it.
+The benchmark's orbit frames the part's bounding sphere at a fixed fill and looks at its
+centre, so the part's position and size exist only in the cameras; with
+``reference_frame="world"`` the rig token states them in the program's own frame.
+
 The decoder predicts the same encoding for the auxiliary camera loss (``losses.CameraLoss``);
 :func:`cameras_from_pose_encoding` turns it back into camera-from-world extrinsics and intrinsics.
 """
@@ -137,3 +145,75 @@ class CameraConditionDecoder(nn.Module):
         hidden = self.trunk(camera_features)
         fov = torch.relu(self.fov(hidden))  # [fov_h, fov_w]
         return torch.cat([self.translation(hidden), self.rotation(hidden), fov], dim=-1)  # (..., 9)
+
+
+def plucker_rays(extrinsics: Tensor, intrinsics: Tensor, grid_hw: Sequence[int], image_size_hw: Sequence[int]
+                 ) -> Tensor:
+    """Rays through the centres of a ``grid_hw`` grid of image cells, camera-from-world
+    extrinsics (B, S, 3, 4) and pixel intrinsics (B, S, 3, 3) -> Plücker coordinates
+    (B, S, h, w, 6): unit direction d and moment c x d, in the extrinsics' world frame."""
+    (h, w), (height, width) = grid_hw, image_size_hw
+    dtype, device = extrinsics.dtype, extrinsics.device
+    ys = (torch.arange(h, dtype=dtype, device=device) + 0.5) * (height / h)
+    xs = (torch.arange(w, dtype=dtype, device=device) + 0.5) * (width / w)
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    pixels = torch.stack([grid_x, grid_y, torch.ones_like(grid_x)], dim=-1)  # (h, w, 3)
+    rotation, translation = extrinsics[..., :3], extrinsics[..., 3]
+    in_camera = torch.einsum("bsij,hwj->bshwi", torch.linalg.inv(intrinsics), pixels)
+    direction = torch.einsum("bsji,bshwj->bshwi", rotation, in_camera)  # R^T K^-1 [u, v, 1]
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    center = -torch.einsum("bsji,bsj->bsi", rotation, translation)  # (B, S, 3)
+    moment = torch.cross(center[:, :, None, None].expand_as(direction), direction, dim=-1)
+    return torch.cat([direction, moment], dim=-1)
+
+
+def rig_summary(extrinsics: Tensor, has_camera: Tensor) -> Tensor:
+    """The point the views look at and their mean distance to it: (B, S, 3, 4) camera-from-world
+    extrinsics, (B, S) bool -> (B, 4) [x, y, z, distance] in the extrinsics' frame.
+
+    The point minimises the summed squared distance to the optical axes of the views with a
+    camera: (sum_i (I - z_i z_i^T)) p = sum_i (I - z_i z_i^T) c_i. One view, or parallel axes,
+    leave it undetermined along the axis; a small ridge term keeps the solve defined there (the
+    least-norm point). A sample without cameras gets zeros (the embedding replaces its token).
+    """
+    rotation, translation = extrinsics[..., :3], extrinsics[..., 3]
+    center = -torch.einsum("bsji,bsj->bsi", rotation, translation)  # (B, S, 3)
+    axis = rotation[..., 2, :]  # optical axis (camera +z) in the world, (B, S, 3)
+    weight = has_camera.to(extrinsics.dtype)[..., None, None]
+    eye = torch.eye(3, dtype=extrinsics.dtype, device=extrinsics.device)
+    projector = (eye - axis[..., :, None] * axis[..., None, :]) * weight  # (B, S, 3, 3)
+    lhs = projector.sum(1) + 1e-4 * eye
+    rhs = torch.einsum("bsij,bsj->bi", projector, center)
+    point = torch.linalg.solve(lhs, rhs)  # (B, 3)
+    count = has_camera.sum(1, keepdim=True).clamp(min=1).to(extrinsics.dtype)
+    distance = ((center - point[:, None]).norm(dim=-1) * has_camera).sum(1, keepdim=True) / count
+    return torch.cat([point, distance], dim=-1)
+
+
+class CameraRayEmbedding(nn.Module):
+    """Cameras -> an embedding of every patch's ray (added to its feature) and a rig token
+    (module doc). Views without a camera get a learned embedding in place of their rays."""
+
+    def __init__(self, feature_dim: int, token_dim: int, hidden_dim: int = 64,
+                 reference_frame: ReferenceFrame = "world") -> None:
+        super().__init__()
+        if reference_frame not in ("first_view", "world"):
+            raise ValueError(f"reference_frame must be 'first_view' or 'world', got {reference_frame!r}")
+        self.reference_frame = reference_frame
+        self.rays = nn.Sequential(nn.Linear(6, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, feature_dim))
+        self.missing_camera = nn.Parameter(torch.zeros(feature_dim))
+        self.rig = nn.Sequential(nn.Linear(4, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, token_dim))
+        self.missing_rig = nn.Parameter(torch.zeros(token_dim))
+
+    def forward(self, extrinsics: Tensor, intrinsics: Tensor, has_camera: Tensor, grid_hw: Sequence[int],
+                image_size_hw: Sequence[int]) -> tuple[Tensor, Tensor]:
+        """-> (patch embeddings (B, S, h, w, feature_dim), rig token (B, token_dim))."""
+        if self.reference_frame == "first_view":
+            extrinsics = relative_to_frame(extrinsics, 0)
+        known = has_camera[..., None, None]
+        extrinsics = torch.where(known, extrinsics, torch.eye(3, 4, dtype=extrinsics.dtype, device=extrinsics.device))
+        intrinsics = torch.where(known, intrinsics, torch.eye(3, dtype=intrinsics.dtype, device=intrinsics.device))
+        rays = self.rays(plucker_rays(extrinsics, intrinsics, grid_hw, image_size_hw))
+        rays = torch.where(has_camera[..., None, None, None], rays, self.missing_camera.to(rays.dtype))
+        rig = self.rig(rig_summary(extrinsics, has_camera))
+        return rays, torch.where(has_camera.any(1, keepdim=True), rig, self.missing_rig.to(rig.dtype))

@@ -66,10 +66,16 @@ class CADLoss(nn.Module):
     so a near miss costs less than a far one, as ACC_param's tolerance of 3 codes counts it; the
     categorical ones (the arc flag, the boolean, the extent type) keep their one-hot target.
     0 (the default) is the paper's cross-entropy.
+
+    ``args_l1_weight`` > 0 adds, beside the cross-entropy, the distance of every used ordinal
+    argument's expected code from its target, |sum_k p_k k - code| / 256 (a 1-D Wasserstein
+    distance to the target's point mass would also count the spread; the expected value is what
+    the gradient needs to pull a bimodal or flat prediction towards the target), reduced as the
+    cross-entropy is. The cross-entropy alone pays the same for a miss by 2 codes as by 200.
     """
 
     def __init__(self, args_weight: float = 2.0, args_reduction: Literal["per_command", "pooled"] = "per_command",
-                 args_sigma: float = 0.0) -> None:
+                 args_sigma: float = 0.0, args_l1_weight: float = 0.0) -> None:
         super().__init__()
         if args_reduction not in ("per_command", "pooled"):
             raise ValueError(f"args_reduction must be 'per_command' or 'pooled', got {args_reduction!r}")
@@ -78,6 +84,9 @@ class CADLoss(nn.Module):
         self.args_weight = args_weight
         self.args_reduction = args_reduction
         self.args_sigma = float(args_sigma)
+        if not args_l1_weight >= 0:
+            raise ValueError(f"args_l1_weight must be >= 0, got {args_l1_weight!r}")
+        self.args_l1_weight = float(args_l1_weight)
         self.register_buffer("cmd_args_mask", torch.as_tensor(CMD_ARGS_MASK, dtype=torch.bool), persistent=False)
         ordinal = torch.tensor([name not in CATEGORICAL_ARGS for name in ARG_NAMES])
         self.register_buffer("ordinal_args", ordinal, persistent=False)
@@ -99,19 +108,34 @@ class CADLoss(nn.Module):
         ce[used] = -(soft * log_p).sum(-1)
         return ce
 
+    def _expected_code_l1(self, args_logits: Tensor, args: Tensor, used: Tensor) -> Tensor:
+        """(B, L, 16) |E[code] - target| / 256 of every used ordinal argument (0 elsewhere)."""
+        ordinal = used & self.ordinal_args
+        p = torch.softmax(args_logits[ordinal].float(), dim=-1)  # (M, 256)
+        expected = p @ torch.arange(ARGS_DIM, device=p.device, dtype=p.dtype)
+        l1 = torch.zeros(used.shape, dtype=p.dtype, device=p.device)
+        l1[ordinal] = (expected - args[ordinal].to(p.dtype)).abs() / ARGS_DIM
+        return l1
+
+    def _reduce(self, per_argument: Tensor, used: Tensor) -> Tensor:
+        if self.args_reduction == "pooled":
+            return per_argument.sum() / used.sum().clamp(min=1)
+        n_used = used.sum(-1)  # (B, L)
+        per_position = per_argument.sum(-1) / n_used.clamp(min=1)
+        return per_position.sum() / (n_used > 0).sum().clamp(min=1)
+
     def forward(self, command_logits: Tensor, args_logits: Tensor, cad: Tensor) -> dict[str, Tensor]:
         commands, args = cad[..., 0].long(), cad[..., 1:].long()  # (B, L), (B, L, 16)
         positions = program_positions(commands)
         command_loss = F.cross_entropy(command_logits[positions].float(), commands[positions])
         used = self.cmd_args_mask[commands] & positions[..., None]  # (B, L, 16)
-        ce = self._args_ce(args_logits, args, used)
-        if self.args_reduction == "pooled":
-            args_loss = ce.sum() / used.sum().clamp(min=1)
-        else:
-            n_used = used.sum(-1)  # (B, L)
-            per_position = ce.sum(-1) / n_used.clamp(min=1)
-            args_loss = per_position.sum() / (n_used > 0).sum().clamp(min=1)
-        return {"command": command_loss, "args": args_loss, "total": command_loss + self.args_weight * args_loss}
+        args_loss = self._reduce(self._args_ce(args_logits, args, used), used)
+        out = {"command": command_loss, "args": args_loss}
+        total = command_loss + self.args_weight * args_loss
+        if self.args_l1_weight > 0:
+            out["args_l1"] = self._reduce(self._expected_code_l1(args_logits, args, used), used)
+            total = total + self.args_l1_weight * out["args_l1"]
+        return {**out, "total": total}
 
 
 @LOSSES.register("camera")

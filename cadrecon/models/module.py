@@ -26,7 +26,12 @@ from cadrecon.io import write_json_atomic
 from cadrecon.metrics.suite import ProgramMetrics
 from cadrecon.models import backbones
 from cadrecon.models.aggregators import AGGREGATORS
-from cadrecon.models.camera_condition import CameraConditionDecoder, CameraConditionEncoder, camera_pose_encoding
+from cadrecon.models.camera_condition import (
+    CameraConditionDecoder,
+    CameraConditionEncoder,
+    CameraRayEmbedding,
+    camera_pose_encoding,
+)
 from cadrecon.models.decoder import ProgramLogits, SequenceDecoder
 from cadrecon.models.finetune import apply_finetuning, parameter_counts
 from cadrecon.models.losses import LossSet
@@ -69,6 +74,14 @@ class CadReconModule(pl.LightningModule):
         camera_decoder: reconstruct each view's camera from its camera-slot feature (+ loss).
         camera_encoder_kwargs: arguments of :class:`CameraConditionEncoder` (depth = L_cam, ...).
         camera_decoder_kwargs: arguments of :class:`CameraConditionDecoder`.
+        camera_decoder_input: what the camera decoder reads: ``camera_slot`` (the paper: each
+            view's camera-slot output) or ``patches`` (the mean of each view's patch features,
+            before any ray embedding, so the camera loss teaches the vision path the views'
+            geometry instead of reading back the slot's own input).
+        camera_rays: add :class:`CameraRayEmbedding` (beyond the paper): each patch feature gets
+            its pixel's ray, and the decoder's memory the rig (look-at point and distance), so
+            the cameras reach the program; needs ``camera_input``.
+        camera_rays_kwargs: arguments of :class:`CameraRayEmbedding` (``reference_frame``, ...).
         aggregator: registered cross-view aggregator (``attention``, ``mean``, ``max``).
         aggregator_kwargs: its arguments beyond input/latent sizes.
         latent_dim: size of the global latent z.
@@ -104,6 +117,9 @@ class CadReconModule(pl.LightningModule):
         camera_decoder: bool = True,
         camera_encoder_kwargs: dict[str, Any] | None = None,
         camera_decoder_kwargs: dict[str, Any] | None = None,
+        camera_decoder_input: str = "camera_slot",
+        camera_rays: bool = False,
+        camera_rays_kwargs: dict[str, Any] | None = None,
         aggregator: str = "attention",
         aggregator_kwargs: dict[str, Any] | None = None,
         latent_dim: int = 256,
@@ -127,6 +143,10 @@ class CadReconModule(pl.LightningModule):
         self.save_hyperparameters()
         if scheduler not in ("constant", "cosine"):
             raise ValueError(f"scheduler must be 'constant' or 'cosine', got {scheduler!r}")
+        if camera_decoder_input not in ("camera_slot", "patches"):
+            raise ValueError(f"camera_decoder_input must be 'camera_slot' or 'patches', got {camera_decoder_input!r}")
+        if camera_rays and not camera_input:
+            raise ValueError("camera_rays=true embeds the input cameras, but camera_input=false withholds them")
 
         kwargs = dict(backbone_kwargs or {})
         kwargs.setdefault("output_layers", [feature_layer])
@@ -151,6 +171,12 @@ class CadReconModule(pl.LightningModule):
                             if camera_decoder else None)
         self.aggregator = AGGREGATORS.build(aggregator, in_channels=feature_dim, latent_dim=latent_dim,
                                             **(aggregator_kwargs or {}))
+        memory_tokens = (decoder_kwargs or {}).get("memory_tokens", 1)
+        if self.aggregator.output == "tokens" and memory_tokens != 1:
+            raise ValueError(f"aggregator={aggregator!r} hands the decoder a token set, but "
+                             f"decoder_kwargs.memory_tokens={memory_tokens} turns one latent vector into tokens")
+        self.camera_rays = (CameraRayEmbedding(feature_dim, latent_dim, **(camera_rays_kwargs or {}))
+                            if camera_rays else None)
         self.decoder = SequenceDecoder(latent_dim=latent_dim, **(decoder_kwargs or {}))
         terms = losses if losses is not None else [{"name": "cad", "weight": 1.0},
                                                     {"name": "camera", "weight": 1.0}]
@@ -171,13 +197,29 @@ class CadReconModule(pl.LightningModule):
         layers, patch_start = self.backbone(images, camera_tokens)
         features = layers[-1]  # (B, S, P, 2C): the one requested layer
         grid_h, grid_w = self.backbone.patch_grid(height, width)
-        patches = features[:, :, patch_start:].unflatten(2, (grid_h, grid_w))  # (B, S, h, w, 2C)
-        aggregated = self.aggregator(patches.float(), view_mask)
-        logits: ProgramLogits = self.decoder(aggregated.latent)
+        patches = features[:, :, patch_start:].unflatten(2, (grid_h, grid_w)).float()  # (B, S, h, w, 2C)
+        rig = None
+        if self.camera_rays is not None:
+            has_camera = batch["has_camera"] & view_mask
+            rays, rig = self.camera_rays(batch["extrinsics"].float(), batch["intrinsics"].float(), has_camera,
+                                         (grid_h, grid_w), (height, width))
+            aggregated = self.aggregator(patches + rays, view_mask)
+        else:
+            aggregated = self.aggregator(patches, view_mask)
+        if aggregated.tokens is not None:
+            tokens, bias = aggregated.tokens, aggregated.token_bias
+            if rig is not None:  # the rig token, read with no bias
+                tokens = torch.cat([tokens, rig[:, None]], dim=1)
+                bias = torch.cat([bias, bias.new_zeros(bias.shape[0], 1)], dim=1)
+            logits: ProgramLogits = self.decoder(tokens=tokens, token_bias=bias)
+        else:
+            logits = self.decoder(aggregated.latent if rig is None else aggregated.latent + rig)
         out = {"command_logits": logits.command_logits, "args_logits": logits.args_logits,
                "view_weights": aggregated.view_weights}
         if self.camera_head is not None:
-            out["camera_pred"] = self.camera_head(features[:, :, 0].float())  # (B, S, 9)
+            camera_features = (features[:, :, 0] if self.hparams.camera_decoder_input == "camera_slot"
+                               else features[:, :, patch_start:].mean(2))
+            out["camera_pred"] = self.camera_head(camera_features.float())  # (B, S, 9)
         return out
 
     def _losses(self, batch: Mapping[str, Any], out: Mapping[str, Tensor]) -> dict[str, Tensor]:
