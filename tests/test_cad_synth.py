@@ -293,3 +293,20 @@ def test_synth_command_writes_vectors_and_report(tmp_path: Path, capsys):
     assert len(built) == 3 and all(entry["status"] == "ok" for entry in built.values())
     # The folder's reports are not read as programs.
     assert stats_command([str(tmp_path)])["sets"][str(tmp_path)]["programs"] == 3
+
+
+def test_a_canonical_config_draws_the_same_designs_in_their_standard_frames():
+    import dataclasses
+
+    plain = SynthConfig.preset("quickstart")
+    canonical = dataclasses.replace(plain, canonical=True, base_turn_prob=1.0, base_flip_prob=1.0)
+    turned = dataclasses.replace(plain, base_turn_prob=1.0, base_flip_prob=1.0)
+    standard = {128, 192}  # the base's gamma codes of the three standard planes' own x axes
+    for index in range(8):
+        vec = synthesize(index, seed=5, config=canonical).vector
+        base = vec[np.flatnonzero(vec[:, 0] == C.EXT_IDX)[0]]
+        assert base[1 + C.ARG_NAMES.index("gamma")] in standard
+        assert base[1 + C.ARG_NAMES.index("e1")] >= 128  # never extruded against its normal
+    gammas = {int(synthesize(i, seed=5, config=turned).vector[:, 1 + C.ARG_NAMES.index("gamma")].max())
+              for i in range(8)}
+    assert gammas - standard  # the plain config turns bases (so the canonical one has something to undo)

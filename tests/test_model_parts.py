@@ -518,3 +518,26 @@ def test_lora_on_a_tiny_vggt(vggt_fixtures: Path) -> None:
     merge_lora(backbone)
     torch.testing.assert_close(backbone(images)[0][-1], adapted, atol=1e-5, rtol=1e-5)
     assert set(backbone.state_dict()) == keys
+
+
+def test_expected_code_l1_is_the_distance_of_the_predicted_code() -> None:
+    from cadrecon.cad.constants import SOL_IDX
+
+    cad = torch.full((1, 60, 17), -1, dtype=torch.long)
+    cad[0, :, 0] = EOS_IDX
+    cad[0, 0, 0], cad[0, 1, 0], cad[0, 1, 1:3] = SOL_IDX, 0, torch.tensor([100, 50])  # SOL, Line(100, 50)
+    cad[0, 2, 0] = EXT_IDX
+    cad[0, 2, 6:17] = torch.tensor([128, 128, 128, 100, 100, 100, 64, 200, 128, 0, 0])
+    used = torch.as_tensor(CMD_ARGS_MASK, dtype=torch.bool)[cad[..., 0]] & program_positions(cad[..., 0])[..., None]
+    for shift in (0, 3, -40):
+        args_logits = torch.full((1, 60, 16, ARGS_DIM), -50.0)
+        target = (cad[..., 1:].clamp(min=0) + shift).clamp(0, ARGS_DIM - 1)
+        args_logits.scatter_(-1, target[..., None], 50.0)  # all mass on the target code + shift
+        loss = CADLoss(args_l1_weight=1.0, args_reduction="pooled")
+        out = loss(torch.zeros(1, 60, 6), args_logits, cad)
+        ordinal = used & loss.ordinal_args
+        # the categorical arguments (b, u) add nothing; every ordinal one is `shift` codes off
+        assert float(out["args_l1"]) == pytest.approx(abs(shift) / ARGS_DIM * ordinal.sum() / used.sum(), abs=1e-6)
+        assert float(out["total"]) == pytest.approx(float(out["command"] + 2 * out["args"] + out["args_l1"]), rel=1e-6)
+    with pytest.raises(ValueError, match="args_l1_weight"):
+        CADLoss(args_l1_weight=-1.0)

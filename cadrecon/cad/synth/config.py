@@ -77,6 +77,12 @@ class SynthConfig:
         clearance: position codes kept between loops, from edges and as the overlap of a join
             (quantization moves in-plane positions by up to about one code).
         max_attempts: draws per program before giving up.
+        canonical: one encoding per solid: the base is sketched in its plane's standard frame
+            (never turned) and a one-sided base extruded along its normal (never flipped), so
+            no solid appears under several programs (with ``base_turn_prob`` the top-plane base
+            appears with gamma codes 128, 192, 64 and 255 for one solid, and a decoder that
+            predicts each argument on its own averages the modes). The draws are still made,
+            so a canonical stream holds the plain one's designs, each in its standard frame.
 
     The fields after ``max_attempts`` tune how the designer draws each part of a program, one
     comment each. ``*_ratios``, ``*_splits`` and ``*_heights`` are picked from uniformly, a pair
@@ -103,6 +109,7 @@ class SynthConfig:
     snap: int = 4
     clearance: int = 4
     max_attempts: int = 40
+    canonical: bool = False
 
     # Outline families (``OUTLINES``); sizes are fractions of the box an outline fills.
     rounded_corner_ratios: tuple[float, ...] = (0.15, 0.25, 0.35)  # a rounded rectangle's corner radius / short side

@@ -148,7 +148,9 @@ class Designer(Layout):
         normal, x_axis = AXIS_FRAMES[name]
         in_plane = [np.array(a, dtype=float) for a in np.eye(3) if abs(np.dot(a, normal)) < 0.5]
         if self.rng.random() < self.cfg.base_turn_prob:  # another in-plane x axis (gamma code) than the standard one
-            x_axis = in_plane[int(self.rng.integers(2))] * float(self.rng.choice([-1.0, 1.0]))
+            turned = in_plane[int(self.rng.integers(2))] * float(self.rng.choice([-1.0, 1.0]))
+            if not self.cfg.canonical:  # drawn all the same, so a canonical stream keeps the plain one's designs
+                x_axis = turned
         return Frame.encode(normal, x_axis)
 
     def draw_base(self) -> None:
@@ -183,7 +185,7 @@ class Designer(Layout):
             minor_len = self.snap(scale * minor, minimum=4)
         minor_len = min(minor_len, major_len)
         if extent_type == ONE_SIDE:
-            sign = -1.0 if rng.random() < self.cfg.base_flip_prob else 1.0
+            sign = -1.0 if rng.random() < self.cfg.base_flip_prob and not self.cfg.canonical else 1.0
             e1, e2, w_lo, w_hi = sign * w_reach, 0.0, min(0.0, sign * w_reach), max(0.0, sign * w_reach)
         elif extent_type == SYMMETRIC:
             e1, e2, w_lo, w_hi = w_reach, 0.0, -w_reach, w_reach
