@@ -214,6 +214,7 @@ def test_config_errors_are_one_line_naming_the_file_and_key(tmp_path, capsys):
 
 
 # --------------------------------------------- 1. quickstart checks --deepcad-json before work
+@pytest.mark.timeout(60)  # the code before the check started the 1,000-model build
 @pytest.mark.parametrize("which", ["missing", "empty"])
 def test_quickstart_checks_the_deepcad_folder_before_building(which, tmp_path, capsys):
     folder = tmp_path / "cad_json"
