@@ -66,3 +66,42 @@ def test_option_combinations_that_cannot_work_are_refused() -> None:
                        aggregator="tokens", decoder_kwargs=dict(d_model=64, num_heads=4, memory_tokens=4))
     with pytest.raises(ValueError, match="camera_decoder_input"):
         tiny_module(camera_decoder_input="global")
+
+
+def test_the_rig_summary_is_the_look_at_point_and_distance_of_an_orbit() -> None:
+    import numpy as np
+
+    from cadrecon.models.camera_condition import plucker_rays, rig_summary
+    from cadrecon.render.trajectory import HandheldOrbit
+    from cadrecon.selection.gad import CameraLayout
+
+    trajectory = HandheldOrbit(num_views=12).sample(3, (56, 56), center=(0.2, -0.1, 0.3), radius=0.7)
+    extrinsics = torch.from_numpy(trajectory.extrinsics())[None]
+    summary = rig_summary(extrinsics, torch.ones(1, 12, dtype=torch.bool))[0].numpy()
+    np.testing.assert_allclose(summary[:3], (0.2, -0.1, 0.3), atol=1e-3)
+    np.testing.assert_allclose(summary[:3], CameraLayout.from_extrinsics(trajectory.extrinsics()).target, atol=1e-4)
+    np.testing.assert_allclose(summary[3], np.mean(trajectory.distance), rtol=1e-3)
+    # the ray through the principal point (28, 28), the centre of cell 28 of a per-pixel grid
+    # (pixel centres at integer coordinates), passes through the look-at point
+    intrinsics = torch.from_numpy(trajectory.intrinsics())[None]
+    assert (intrinsics[..., :2, 2] == 28).all()
+    rays = plucker_rays(extrinsics, intrinsics, (56, 56), (56, 56))[0, :, 28, 28].numpy()  # (V, 6)
+    direction, moment = rays[:, :3], rays[:, 3:]
+    offset = np.asarray((0.2, -0.1, 0.3))
+    # a point p lies on the ray (d, m) when p x d = m
+    np.testing.assert_allclose(np.cross(offset, direction), moment, atol=1e-5)
+
+
+def test_init_checkpoint_starts_the_whole_model_from_a_run(tmp_path) -> None:
+    trained = tiny_module(aggregator="tokens", camera_rays=True)
+    path = tmp_path / "model.pt"
+    torch.save({"state_dict": trained.state_dict()}, path)
+    started = tiny_module(aggregator="tokens", camera_rays=True, init_checkpoint=str(path))
+    for (name, a), b in zip(trained.state_dict().items(), started.state_dict().values()):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match="init_checkpoint .*not this model's weights"):
+        tiny_module(aggregator="tokens", camera_rays=False, init_checkpoint=str(path))
+    from cadrecon.models.loading import build_model
+
+    rebuilt = build_model(dict(started.hparams))  # a rebuild never reads the starting point again
+    assert rebuilt.hparams.init_checkpoint is None

@@ -1,4 +1,4 @@
-"""Reading shards (DESIGN.md §3) through webdataset: URLs -> checked samples -> ``ModelSample``.
+"""Reading shards (docs/formats.md §4) through webdataset: URLs -> checked samples -> ``ModelSample``.
 
 Where the shards are (``data.root``, see :func:`shard_location`): a local folder, a ``file:``
 URL, an ``http(s)://`` URL or a ``pipe:`` command, each either a base (``NAME.tar`` and
@@ -276,16 +276,42 @@ def iter_shard_samples(url: str, expected: int | None = None,
     """The raw samples (``{"__key__", "__url__", member suffix: bytes}``) of one shard, grouped
     by webdataset's ``group_by_keys`` from :func:`~cadrecon.data.tar_stream.tar_members`; raises
     ShardError naming the shard when it cannot be opened or read, when a sample's members are
-    not contiguous or one appears twice, or when the sample count is not ``expected``."""
+    not contiguous or one appears twice, or when the sample count is not ``expected``.
+
+    A sample is yielded only once it is known to be whole. One that ends before the stream does
+    is (the next sample's first member followed it); the last one is held back until the stream
+    has ended as it should: the command (curl, a ``pipe:``) exited with success and the count is
+    the manifest's. A source that stops at a member boundary (a server that stalls or dies mid-shard,
+    curl exiting 28 or 18) would otherwise end the tar quietly and hand on its last, partial
+    sample: whether the exit was seen at the end-of-stream read is a race (webdataset's ``Pipe``
+    only polls), so the exit status is waited for, never polled, before that sample goes out."""
     try:
         stream = open_url(url, remote)
     except (OSError, ValueError) as error:  # ValueError: a scheme or mode gopen refuses
         raise ShardError(f"cannot open shard {url}: {error}") from error
-    files = tar_members(stream, url)
+    ended = False  # the tar stream has ended (end-of-archive blocks, or no more bytes)
+
+    def members() -> Iterator[dict[str, Any]]:
+        nonlocal ended
+        yield from tar_members(stream, url)
+        ended = True
+
+    finished = False
+
+    def finish() -> None:
+        """Raise unless the stream ended as a whole shard does (its command's status waited for)."""
+        nonlocal finished
+        finished = True
+        failure = _stream_failure(stream)
+        if failure:
+            raise ShardError(f"cannot read shard {url}: {failure}")
+        if expected is not None and count != expected:
+            raise ShardError(f"truncated or altered shard {url}: {count} samples, the manifest says {expected}")
+
     seen: set[str] = set()
     count = 0
     try:
-        for raw in tariterators.group_by_keys(files):
+        for raw in tariterators.group_by_keys(members()):
             key = raw["__key__"]
             if "/" in key:
                 raise ShardError(f"shard {url}: member {key!r} is not a sample member (a path)")
@@ -293,10 +319,11 @@ def iter_shard_samples(url: str, expected: int | None = None,
                 raise ShardError(f"shard {url}: members of sample {key!r} are not contiguous")
             seen.add(key)
             count += 1
+            if ended:  # the last sample: whole only if the stream ended as it should
+                finish()
             yield raw
-        failure = _stream_failure(stream)
-        if failure:
-            raise ShardError(f"cannot read shard {url}: {failure}")
+        if not finished:
+            finish()
     except ShardError:
         raise
     except PipeStalled as error:
@@ -307,8 +334,6 @@ def iter_shard_samples(url: str, expected: int | None = None,
         raise ShardError(f"corrupt or unreadable shard {url}: {message}") from error
     finally:
         _close(stream)
-    if expected is not None and count != expected:
-        raise ShardError(f"truncated or altered shard {url}: {count} samples, the manifest says {expected}")
 
 
 # ------------------------------------------------------------------------------ decoding
@@ -392,7 +417,7 @@ MEMBER_DECODER = autodecode.Decoder([decode_png_member, decode_npy_member])
 
 def _check_sample_arrays(arrays: dict[str, np.ndarray], n_frames: int, where: str) -> None:
     """Raise ShardError unless every array has the dtype, shape, finite values and code ranges
-    DESIGN.md §3 fixes (the model indexes embeddings and losses with the codes)."""
+    docs/formats.md §4 fixes (the model indexes embeddings and losses with the codes)."""
     def bad(name: str, problem: str) -> ShardError:
         return ShardError(f"sample {where}: {name} {problem}")
 

@@ -154,8 +154,10 @@ def plucker_rays(extrinsics: Tensor, intrinsics: Tensor, grid_hw: Sequence[int],
     (B, S, h, w, 6): unit direction d and moment c x d, in the extrinsics' world frame."""
     (h, w), (height, width) = grid_hw, image_size_hw
     dtype, device = extrinsics.dtype, extrinsics.device
-    ys = (torch.arange(h, dtype=dtype, device=device) + 0.5) * (height / h)
-    xs = (torch.arange(w, dtype=dtype, device=device) + 0.5) * (width / w)
+    # a cell of p pixels spans pixel centres k p .. (k + 1) p - 1 (integer coordinates are pixel
+    # centres, docs/formats.md §3), so its centre is at (k + 1/2) p - 1/2
+    ys = (torch.arange(h, dtype=dtype, device=device) + 0.5) * (height / h) - 0.5
+    xs = (torch.arange(w, dtype=dtype, device=device) + 0.5) * (width / w) - 0.5
     grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
     pixels = torch.stack([grid_x, grid_y, torch.ones_like(grid_x)], dim=-1)  # (h, w, 3)
     rotation, translation = extrinsics[..., :3], extrinsics[..., 3]
@@ -175,6 +177,7 @@ def rig_summary(extrinsics: Tensor, has_camera: Tensor) -> Tensor:
     camera: (sum_i (I - z_i z_i^T)) p = sum_i (I - z_i z_i^T) c_i. One view, or parallel axes,
     leave it undetermined along the axis; a small ridge term keeps the solve defined there (the
     least-norm point). A sample without cameras gets zeros (the embedding replaces its token).
+    The point is GAD's ``CameraLayout.target`` (numpy, one sample), batched in torch.
     """
     rotation, translation = extrinsics[..., :3], extrinsics[..., 3]
     center = -torch.einsum("bsji,bsj->bsi", rotation, translation)  # (B, S, 3)

@@ -1,10 +1,10 @@
 """Rebuilding a trained model: a run's ``model`` section, or a ``cadrecon fit`` checkpoint, ->
 :class:`~cadrecon.models.module.CadReconModule`.
 
-The one rule of every rebuild (:data:`REBUILD`): ``backbone_checkpoint`` is dropped. A rebuilt
-model's weights come from the run's own checkpoint (or are not needed at all, as when its
-parameters are counted on the meta device), so a rebuild never reads a backbone checkpoint and
-never downloads one from the hub.
+The one rule of every rebuild (:data:`REBUILD`): ``backbone_checkpoint`` and ``init_checkpoint``
+(the weights a run started from) are dropped. A rebuilt model's weights come from the run's own
+checkpoint (or are not needed at all, as when its parameters are counted on the meta device), so
+a rebuild never reads a backbone checkpoint or a starting point and never downloads one.
 
 What :func:`load_run` reads from a checkpoint (``torch.load(weights_only=True)``: tensors and
 plain containers only): ``hyper_parameters``, the arguments of ``CadReconModule``, which rebuild
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 # Set on every rebuild, whatever the run's config says (module doc).
-REBUILD: dict[str, Any] = {"backbone_checkpoint": None}
+REBUILD: dict[str, Any] = {"backbone_checkpoint": None, "init_checkpoint": None}
 
 
 class RunLoadError(ValueError):

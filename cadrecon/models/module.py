@@ -65,6 +65,11 @@ class CadReconModule(pl.LightningModule):
         backbone_kwargs: the backbone's own arguments (VGGT's Aggregator arguments for ``vggt``).
         backbone_checkpoint: official VGGT weights: a local file or a hub id such as
             ``facebook/VGGT-1B`` (only then is the network used).
+        init_checkpoint: weights of the whole model to start from (after ``backbone_checkpoint``
+            and fine-tuning are applied): a checkpoint file with a ``state_dict`` of this very
+            architecture (a ``cadrecon fit`` checkpoint), or ``cadrecon:NAME`` for one shipped in
+            ``cadrecon/priors/``; loaded strictly, weights only. A run trained on other programs
+            hands its model on this way (the quickstart starts from ``cadrecon:quickstart_model``).
         finetune: ``lora`` (paper), ``full`` (SFT) or ``frozen``.
         lora_rank / lora_alpha / lora_dropout / lora_targets: LoRA settings (targets: module
             name suffixes or a regex; None keeps the fine-tuning module's default).
@@ -107,6 +112,7 @@ class CadReconModule(pl.LightningModule):
         backbone: str = "vggt",
         backbone_kwargs: dict[str, Any] | None = None,
         backbone_checkpoint: str | None = None,
+        init_checkpoint: str | None = None,
         finetune: str = "lora",
         lora_rank: int = 32,
         lora_alpha: float | None = None,
@@ -184,6 +190,20 @@ class CadReconModule(pl.LightningModule):
             terms = [t for t in terms if t["name"] != "camera"]
         self.losses = LossSet(terms)
         self._init_metrics()
+        if init_checkpoint:
+            self._load_initial_weights(init_checkpoint)
+
+    def _load_initial_weights(self, source: str) -> None:
+        from cadrecon.models.backbones.checkpoint import SHIPPED_SCHEME, shipped_prior
+        from cadrecon.models.checkpoint_io import read_checkpoint_file
+
+        path = shipped_prior(source) if source.startswith(SHIPPED_SCHEME) else Path(source)
+        state = read_checkpoint_file(path)["state_dict"]
+        missing, unexpected = self.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(f"init_checkpoint {source}: not this model's weights (missing {sorted(missing)[:4]}, "
+                             f"unexpected {sorted(unexpected)[:4]} of {len(missing)} / {len(unexpected)} keys)")
+        log.info("model weights from %s", path)
 
     # ------------------------------------------------------------------ model
     def forward(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
