@@ -27,8 +27,10 @@ table:
       paper: {acc_cmd: 0.8213, acc_param: 0.7104, cd_mean: 0.0670, cd_median: 0.0062}
 variants:
   no_camera:
-    # the model never sees a camera: no camera tokens (VGGT's own token), no camera loss
-    train: {model.camera_input: false, model.camera_decoder: false, data.use_cameras: false}
+    # the model never sees a camera: no camera tokens (VGGT's own token), no rays (the
+    # quickstart's camera_rays), no camera loss
+    train: {model.camera_input: false, model.camera_rays: false, model.camera_decoder: false,
+            data.use_cameras: false}
     test: {data.selection: random}
   camera_input:
     train: {model.camera_input: true, model.camera_decoder: false}

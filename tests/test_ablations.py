@@ -202,3 +202,18 @@ def test_an_unknown_config_key_fails_naming_the_variant(tmp_path, resolver):
     path = _write(tmp_path, {"base": BASE, "table": TABLE, "variants": {"a": {"train": {"model.aggregater": "max"}}}})
     with pytest.raises(AblationError, match=r"variant 'a' does not resolve.*aggregater"):
         plan_sweep([load_ablation(path)], "paper", tmp_path / "out", resolver=resolver)
+
+
+BEYOND_PAPER = sorted((ROOT / "ablations" / "beyond").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", BEYOND_PAPER, ids=lambda p: p.stem)
+def test_tables_beyond_the_paper_resolve_at_quickstart_scale(resolver, tmp_path, path):
+    """Files under ablations/beyond/ fill tables of their own (no paper label, quickstart scale)."""
+    ablation = load_ablation(path)
+    assert not ablation.table.paper_label and set(ablation.bases) == {"quickstart"}
+    plan = plan_sweep([ablation], "quickstart", tmp_path, resolver=resolver)
+    assert {s.name for s in plan.steps} == set(ablation.variants)
+    for step in plan.steps:
+        for key, value in step.variant.train.items():
+            assert _value(step.test_config, key) == value, (step.name, key)
