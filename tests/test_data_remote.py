@@ -9,9 +9,11 @@ import functools
 import http.server
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
+import tarfile
 import threading
 import time
 from collections.abc import Iterator
@@ -22,7 +24,7 @@ import torch
 from conftest import ROOT
 
 from cadrecon.data.datamodule import ShardDataModule
-from cadrecon.data.reading import ShardError, SplitShards, shard_location
+from cadrecon.data.reading import RemoteOptions, ShardError, SplitShards, shard_location
 
 
 class ShardHandler(http.server.SimpleHTTPRequestHandler):
@@ -149,6 +151,30 @@ def test_a_server_dying_or_stalling_mid_shard_is_named_within_the_timeout(served
             for _ in datamodule(f"{url}/shards", remote_timeout=2).train_dataloader():
                 pass
         assert time.perf_counter() - started < 20
+
+
+def test_a_source_that_fails_after_a_member_boundary_never_hands_on_the_partial_sample(served: Path) -> None:
+    """The stream ends cleanly mid-sample (at a member header, as when curl gives up) and the
+    command exits with an error only after: no partial sample is yielded, whatever the timing."""
+    from cadrecon.data.reading import iter_shard_samples
+
+    shard = sorted((served / "shards").glob("train-*.tar"))[0]
+    with tarfile.open(shard) as tar:
+        members = [m for m in tar if m.isfile()]
+    keys = [m.name.split(".", 1)[0] for m in members]
+    third = keys.index(sorted(set(keys))[2])
+    cut = members[third + 1].offset  # after the third sample's first member
+    full = {m.name.split(".", 1)[1] for m in members if m.name.startswith(keys[0] + ".")}
+    # EOF (stdout closed) a second before the exit status: a poll at the EOF read sees it running
+    command = f"head -c {cut} {shlex.quote(str(shard))}; exec >&-; sleep 1; exit 3"
+    got = []
+    with pytest.raises(ShardError, match=r"cannot read shard pipe:.*the command exited with status 3"):
+        for raw in iter_shard_samples(f"pipe:{command}", None, RemoteOptions(timeout_s=10)):
+            got.append({k for k in raw if not k.startswith("__")})
+    assert got == [full, full]
+    with pytest.raises(ShardError, match=r"truncated or altered shard .*: 3 samples, the manifest says 6"):
+        for raw in iter_shard_samples(f"pipe:head -c {cut} {shlex.quote(str(shard))}", 6, RemoteOptions(timeout_s=10)):
+            assert {k for k in raw if not k.startswith("__")} == full
 
 
 def test_a_server_that_dies_mid_epoch_is_named(served: Path) -> None:
