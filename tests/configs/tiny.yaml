@@ -20,8 +20,9 @@ model:
     num_heads: 2
   camera_decoder_kwargs:
     hidden_dim: 32
-  aggregator_kwargs:
-    channels: [32]
+  # the quickstart's tokens aggregator takes no conv channels (a pooled aggregator set by a test
+  # then runs its default encoder)
+  aggregator_kwargs: {}
   latent_dim: 32
   decoder_kwargs:
     d_model: 32
