@@ -29,6 +29,11 @@ from cadrecon.io import finite_or_none
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
 SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
+# The model the quickstart starts from: configs/quickstart.yaml's model trained on 3,000 programs
+# of another synthetic stream (configs/quickstart_init.yaml; provenance in
+# cadrecon/priors/quickstart_model.json). Two CPU cores in 20 minutes give too few steps to
+# learn the programs from the prior alone (benchmarks/results/geometry.md).
+DEFAULT_INIT: str | None = None
 # both protocols, DeepCAD's (CD, invalid ratio) and cadrille's (IoU, unit-cube CD, its IR)
 PROTOCOLS = ("deepcad", "cadrille")
 
@@ -148,9 +153,11 @@ def _check_deepcad_json(folder: str) -> None:
 
 def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: str | None = None,
                workers: int = 2, max_steps: int | None = None, gallery_items: int = 6,
-               deepcad_json: str | None = None) -> dict[str, Any]:
+               deepcad_json: str | None = None, init_checkpoint: str | None = DEFAULT_INIT) -> dict[str, Any]:
     """Run the five steps; returns the content of ``metrics.json``. With ``deepcad_json`` (a
-    DeepCAD cad_json folder) the same checkpoint and baselines are also scored on those models."""
+    DeepCAD cad_json folder) the same checkpoint and baselines are also scored on those models.
+    ``init_checkpoint`` (``model.init_checkpoint``): the weights training starts from; None
+    trains the config's model from its backbone prior alone."""
     from cadrecon.cli import run_group
     from cadrecon.errors import check_output_dir
     from cadrecon.eval.report import Report, Table, write_report
@@ -181,6 +188,8 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                  f"--seed_everything={seed}"]
     if max_steps is not None:
         overrides.append(f"--trainer.max_steps={max_steps}")
+    if init_checkpoint:
+        overrides.append(f"--model.init_checkpoint={init_checkpoint}")
     cli = run_lightning_cli(["-c", str(config_path), *overrides], run=False)
     # an interrupted quickstart continues from its newest loadable checkpoint
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=resume_checkpoint(cli.trainer))
@@ -249,8 +258,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--config", default=None, help=f"training config (default: {DEFAULT_CONFIG})")
     parser.add_argument("--workers", type=int, default=2, help="processes for building and scoring solids")
     parser.add_argument("--max-steps", type=int, default=None, help="override the config's training steps")
+    parser.add_argument("--init-checkpoint", default=DEFAULT_INIT,
+                        help=f"weights training starts from (default: {DEFAULT_INIT}; 'none': the config's "
+                             "backbone prior alone)")
     parser.add_argument("--deepcad-json", default=None,
                         help="also score the checkpoint and the baselines on these DeepCAD cad_json models")
     options = parser.parse_args(argv)
     quickstart(options.out, options.models, options.seed, options.config, options.workers, options.max_steps,
-               deepcad_json=options.deepcad_json)
+               deepcad_json=options.deepcad_json,
+               init_checkpoint=None if options.init_checkpoint == "none" else options.init_checkpoint)

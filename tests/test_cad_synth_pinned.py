@@ -2,7 +2,8 @@
 
 The digests were computed before ``cadrecon/cad/synth.py`` was split into a package; any change to
 a drawn program (a constant, the order of random draws, a rounding) changes them. A change that is
-meant to alter the distribution updates them in the same commit, and says so.
+meant to alter the distribution updates them in the same commit, and says so: the quickstart
+preset's digests changed when it became canonical (its bases no longer turned or flipped).
 """
 
 from __future__ import annotations
@@ -20,9 +21,9 @@ PINNED = {
     ("default", 0): "c77415b4c3433126fedd74e9a875242b7d8d97a65491eee39c8fbf658185a8ba",
     ("default", 7): "4a4a08b63dad5a8a21f6c5cde9daf54dd4135ef78ff03a87bc7d3775aa0f8718",
     ("default", 2026): "4887d9b16c6c57f6283bb6a19da7c61a9155f853315c496103ce1f992ce33b61",
-    ("quickstart", 0): "c4fe89ee690d6c6cdfc38957940711a1aadcf0f0578a645509bbd2fa3e749a34",
-    ("quickstart", 7): "131faead155ae0a3fcaa454d65ba0ac5f67c6c0d85c4ed2cca981eeaa069d656",
-    ("quickstart", 2026): "6406c400b7a824f33f70fea76f25d23c974513442fe944a276266405ee8e459c",
+    ("quickstart", 0): "e994281d66488f22dc9b26e70f95bb767f5a05b502603cab726aa9c2cfb636f0",
+    ("quickstart", 7): "b61e1db5f39eb2dca33a3d1d9c04f8f86a9549d88b57ec58a2bdc75edc4e75e3",
+    ("quickstart", 2026): "ea5b642c6b552f2457f9c8dd4001dc29c1d3e4eaa920819f1f8df778b344b8e8",
 }
 PROGRAMS_PER_STREAM = 40
 GENERATOR_PINNED = "feeef161220b9c0e7673ffa38970acaa2e49342d0689279251ed3fd0bb93b24e"

@@ -239,7 +239,8 @@ PRESETS: dict[str, SynthConfig] = {
     # What a toy model trained on one CPU for minutes can learn to see at 112 px: one or two
     # steps (a base body and one join or cut), up to two holes, outlines whose curve counts differ
     # visibly, the three standard planes (a rotated plane's 8-bit angles are the hardest
-    # parameters), sizes on a 1/16 grid.
+    # parameters), sizes on a 1/16 grid; canonical, so one solid has one program (the toy
+    # model's decoder predicts each argument on its own and would average a solid's encodings).
     "quickstart": SynthConfig(
         n_extrusions=(1, 2), holes=(0, 2), max_curves_per_loop=8,
         outer_shapes=_weights(rectangle=0.4, circle=0.3, rounded_rectangle=0.1, slot=0.1, l_shape=0.1)(),
@@ -248,5 +249,5 @@ PRESETS: dict[str, SynthConfig] = {
         booleans=_weights(join=0.5, cut=0.5)(),
         extents=_weights(one_side=0.9, symmetric=0.1)(),
         planes=_weights(top=0.6, front=0.2, right=0.2)(),
-        thickness=(0.1, 1.0), snap=8),
+        thickness=(0.1, 1.0), snap=8, canonical=True),
 }
