@@ -4,6 +4,9 @@
 #   cadrecon fit -c configs/full.yaml --data.root=data/shards
 # The checkpoint is fetched from the hub only because this file names a hub id; point
 # --model.backbone_checkpoint at a local model.pt to stay offline.
+# docs/paper.md lists every element of the paper beside this file (faithful / deviates / ambiguous),
+# including why no LoRA target set reproduces the paper's 12.52M trainable parameters (this trains
+# 82.2M: python benchmarks/paper_param_counts.py) and that the paper decodes without the grammar.
 seed_everything: 0
 trainer:
   accelerator: gpu
