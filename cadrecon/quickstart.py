@@ -18,7 +18,7 @@ import logging
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,8 @@ import numpy as np
 from cadrecon.io import finite_or_none
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "quickstart.yaml"
+# the paper's recipe at toy size, and the geometry path on top (benchmarks/results/geometry.md)
+DEFAULT_CONFIGS = (REPO_ROOT / "configs" / "quickstart.yaml", REPO_ROOT / "configs" / "quickstart_geometry.yaml")
 SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
 # The model the quickstart starts from: configs/quickstart.yaml's model trained on 3,000 programs
 # of another synthetic stream (configs/quickstart_init.yaml; provenance in
@@ -151,7 +152,7 @@ def _check_deepcad_json(folder: str) -> None:
         raise ValueError(f"{folder}: no DeepCAD models (*.json, *.h5) in it (--deepcad-json)")
 
 
-def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: str | None = None,
+def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, config: Sequence[str] = (),
                workers: int = 2, max_steps: int | None = None, gallery_items: int = 6,
                deepcad_json: str | None = None, init_checkpoint: str | None = DEFAULT_INIT) -> dict[str, Any]:
     """Run the five steps; returns the content of ``metrics.json``. With ``deepcad_json`` (a
@@ -165,9 +166,11 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     from cadrecon.metrics.keys import SUMMARY_KEYS
     from cadrecon.train import resume_checkpoint, run_lightning_cli
 
-    config_path = Path(config) if config else DEFAULT_CONFIG
-    if not config_path.is_file():
-        raise FileNotFoundError(f"quickstart config not found: {config_path} (pass --config)")
+    config_paths = [Path(c) for c in ([config] if isinstance(config, str) else config)] or list(DEFAULT_CONFIGS)
+    for config_path in config_paths:
+        if not config_path.is_file():
+            raise FileNotFoundError(f"quickstart config not found: {config_path} (pass --config)")
+    names = " + ".join(p.name for p in config_paths)
     if deepcad_json:  # before the synthetic build: a mistyped folder costs nothing
         _check_deepcad_json(deepcad_json)
     out = check_output_dir(out)
@@ -181,7 +184,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                        "--split-fractions", *map(str, SPLIT_FRACTIONS),
                        "--workers", str(workers), "-o", str(shards)])
 
-    _step(2, 5, f"training {config_path.name} -> {train_dir}")
+    _step(2, 5, f"training {names} -> {train_dir}")
     overrides = [f"--data.root={shards}", f"--trainer.default_root_dir={train_dir}",
                  f"--trainer.logger.init_args.save_dir={train_dir}",
                  f"--checkpoint.dirpath={train_dir / 'checkpoints'}",
@@ -190,7 +193,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
         overrides.append(f"--trainer.max_steps={max_steps}")
     if init_checkpoint:
         overrides.append(f"--model.init_checkpoint={init_checkpoint}")
-    cli = run_lightning_cli(["-c", str(config_path), *overrides], run=False)
+    cli = run_lightning_cli([*(a for p in config_paths for a in ("-c", str(p))), *overrides], run=False)
     # an interrupted quickstart continues from its newest loadable checkpoint
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=resume_checkpoint(cli.trainer))
 
@@ -217,7 +220,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
               "retrieval": {k: retrieved_metrics.get(k) for k in SUMMARY_KEYS},
               "details": {"model": model_metrics, "baseline": baseline, "retrieval": retrieved_metrics,
                           "retrieved_ids": retrieved,
-                          "models": models, "seed": seed, "config": str(config_path)}}
+                          "models": models, "seed": seed, "config": [str(p) for p in config_paths]}}
     tables = [Table("Test split", {"VGGT-CAD (quickstart)": result["details"]["model"],
                                    "Most common training program": result["details"]["baseline"],
                                    "Nearest training model by its views": result["details"]["retrieval"]},
@@ -238,11 +241,11 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     report = Report(
         title="cadrecon quickstart: synthetic benchmark",
         intro=(f"{sum(manifest['counts'].values())} synthetic models (seed {seed}), 36 posed 112 px views "
-               f"each; a toy-size VGGT-CAD trained {start} on one CPU ({config_path.name}). "
+               f"each; a toy-size VGGT-CAD trained {start} on one CPU ({names}). "
                "These numbers measure the pipeline on toy data, not the paper's setting."),
         tables=tables,
         gallery=gallery(cli, shards, gallery_items, chosen),
-        appendix={"Configuration": config_path.read_text()})
+        appendix={f"Configuration: {p.name}": p.read_text() for p in config_paths})
     paths = write_report(report, out)
     print(json.dumps({k: result[k] for k in ("model", "baseline", "retrieval")}, indent=2))
     print(f"report: {paths['html']}  ({result['details']['wall_s']} s)", file=sys.stderr)
@@ -255,7 +258,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="runs/quickstart", help="output folder (default: runs/quickstart)")
     parser.add_argument("--models", type=int, default=1000, help="synthetic models to build")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--config", default=None, help=f"training config (default: {DEFAULT_CONFIG})")
+    parser.add_argument("--config", nargs="+", default=(), metavar="YAML",
+                        help="training configs, later ones overriding earlier ones (default: "
+                             f"{' '.join(str(p.relative_to(REPO_ROOT)) for p in DEFAULT_CONFIGS)})")
     parser.add_argument("--workers", type=int, default=2, help="processes for building and scoring solids")
     parser.add_argument("--max-steps", type=int, default=None, help="override the config's training steps")
     parser.add_argument("--init-checkpoint", default=DEFAULT_INIT,

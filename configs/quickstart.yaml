@@ -34,11 +34,8 @@ model:
     gradient_checkpointing: false
   # the shipped prior (cadrecon/priors/quickstart.pt; its provenance in quickstart.json)
   backbone_checkpoint: cadrecon:quickstart
-  # The geometry path (benchmarks/results/geometry.md; the paper's recipe is configs/full.yaml
-  # and the "pooled" row of ablations/geometry.yaml). Each choice is one measured lever:
-  # full tuning: LoRA freezes the patch embedding, norms and LayerScale, and the prior's blocks
-  # add only 4-6% to their input, so under LoRA the aggregator sees a nearly fixed projection
-  finetune: full
+  finetune: lora
+  lora_rank: 8
   camera_input: true
   camera_decoder: true
   camera_encoder_kwargs:
@@ -46,19 +43,9 @@ model:
     num_heads: 4
   camera_decoder_kwargs:
     hidden_dim: 64
-  # the camera loss on what the pixels say (the patches), not on the camera slot, which holds
-  # the encoder's own input
-  camera_decoder_input: patches
-  # cameras that reach the program: each patch's ray and the rig (look-at point, distance) in
-  # the program's frame, where the part's position and size are (the orbit frames them out of
-  # the pixels: benchmarks/results/probe_features.md)
-  camera_rays: true
-  camera_rays_kwargs:
-    reference_frame: world
-  # views kept spatial: the decoder attends to every view's 8 x 8 patch grid, not one pooled
-  # vector (a pooled vector loses the part's proportions: probe_features.md)
-  aggregator: tokens
-  aggregator_kwargs: {}
+  aggregator: attention
+  aggregator_kwargs:
+    channels: [64]
   latent_dim: 128
   decoder_kwargs:
     d_model: 128
@@ -68,9 +55,8 @@ model:
     dropout: 0.0
   losses:
     # Gaussian targets (sigma 1 code) for the ordinal arguments: a toy model trained for minutes
-    # learns where codes are close; configs/full.yaml keeps the paper's one-hot cross-entropy.
-    # The expected-code L1 beside it pulls a spread or bimodal prediction to the target.
-    - {name: cad, weight: 1.0, init_args: {args_weight: 2.0, args_sigma: 1.0, args_l1_weight: 5.0}}
+    # learns where codes are close; configs/full.yaml keeps the paper's one-hot cross-entropy
+    - {name: cad, weight: 1.0, init_args: {args_weight: 2.0, args_sigma: 1.0}}
     - {name: camera, weight: 1.0}
   lr: 0.001
   scheduler: cosine

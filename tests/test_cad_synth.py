@@ -300,13 +300,15 @@ def test_a_canonical_config_draws_the_same_designs_in_their_standard_frames():
 
     plain = SynthConfig.preset("quickstart")
     canonical = dataclasses.replace(plain, canonical=True, base_turn_prob=1.0, base_flip_prob=1.0)
-    turned = dataclasses.replace(plain, base_turn_prob=1.0, base_flip_prob=1.0)
+    turned = dataclasses.replace(plain, canonical=False, base_turn_prob=1.0, base_flip_prob=1.0)
     standard = {128, 192}  # the base's gamma codes of the three standard planes' own x axes
     for index in range(8):
         vec = synthesize(index, seed=5, config=canonical).vector
         base = vec[np.flatnonzero(vec[:, 0] == C.EXT_IDX)[0]]
         assert base[1 + C.ARG_NAMES.index("gamma")] in standard
         assert base[1 + C.ARG_NAMES.index("e1")] >= 128  # never extruded against its normal
-    gammas = {int(synthesize(i, seed=5, config=turned).vector[:, 1 + C.ARG_NAMES.index("gamma")].max())
-              for i in range(8)}
-    assert gammas - standard  # the plain config turns bases (so the canonical one has something to undo)
+    def base_gamma(vec: np.ndarray) -> int:
+        return int(vec[np.flatnonzero(vec[:, 0] == C.EXT_IDX)[0], 1 + C.ARG_NAMES.index("gamma")])
+
+    # the plain config turns bases (so the canonical one has something to undo)
+    assert {base_gamma(synthesize(i, seed=5, config=turned).vector) for i in range(16)} - standard

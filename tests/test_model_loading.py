@@ -41,7 +41,7 @@ def test_build_model_never_reads_the_backbone_checkpoint():
         assert build_model(SECTION, constrained_decoding=True).hparams["constrained_decoding"] is True
     # an override cannot bring the backbone checkpoint back
     assert build_model(SECTION, backbone_checkpoint="vggt").hparams["backbone_checkpoint"] is None
-    assert set(REBUILD) == {"backbone_checkpoint"}
+    assert set(REBUILD) == {"backbone_checkpoint", "init_checkpoint"}
 
 
 def test_load_run_restores_the_weights_and_hands_back_the_settings(trained):

@@ -42,7 +42,7 @@ def test_non_finite_loss_stops_training_and_keeps_the_good_checkpoint(tiny_shard
                          enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0,
                          callbacks=[checkpoints, PoisonAtStep.make(2)])
     with pytest.raises(NonFiniteLossError, match="non-finite training loss at step 2"):
-        trainer.fit(_tiny_model(), datamodule=data)
+        trainer.fit(_tiny_model("pooled"), datamodule=data)
     saved = torch.load(tmp_path / "last.ckpt", map_location="cpu", weights_only=True)
     assert saved["global_step"] == 2  # the last good step
     assert all(torch.isfinite(t).all() for t in saved["state_dict"].values() if t.is_floating_point())

@@ -20,9 +20,8 @@ model:
     num_heads: 2
   camera_decoder_kwargs:
     hidden_dim: 32
-  # the quickstart's tokens aggregator takes no conv channels (a pooled aggregator set by a test
-  # then runs its default encoder)
-  aggregator_kwargs: {}
+  aggregator_kwargs:
+    channels: [32]
   latent_dim: 32
   decoder_kwargs:
     d_model: 32
