@@ -34,7 +34,7 @@ SPLIT_FRACTIONS = (0.8, 0.05, 0.15)
 # of another synthetic stream (configs/quickstart_init.yaml; provenance in
 # cadrecon/priors/quickstart_model.json). Two CPU cores in 20 minutes give too few steps to
 # learn the programs from the prior alone (benchmarks/results/geometry.md).
-DEFAULT_INIT: str | None = None
+DEFAULT_INIT: str | None = "cadrecon:quickstart_model"
 # both protocols, DeepCAD's (CD, invalid ratio) and cadrille's (IoU, unit-cube CD, its IR)
 PROTOCOLS = ("deepcad", "cadrille")
 
