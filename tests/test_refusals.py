@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from test_checkpoint_safety import CONFIGS, Payload
 from test_data_values import SIZE, sample_members, write_dataset
 
 from cadrecon.cli import main
@@ -69,15 +69,6 @@ def test_a_frame_of_another_size_names_the_shard_sample_and_member():
 
 
 # ----------------------------------------------- 2. one checkpoint reader, for every command
-CONFIGS = ["-c", str(ROOT / "configs" / "quickstart.yaml"), "-c", str(ROOT / "tests" / "configs" / "tiny.yaml")]
-class Payload:
-    """Unpickling this runs code: it creates ``marker``."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return Path.touch, (self.marker,)
 
 
 @pytest.fixture(scope="module")
