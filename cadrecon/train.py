@@ -70,6 +70,38 @@ class ExactResume(Callback):
             torch.cuda.set_rng_state_all(state_dict["cuda"])
 
 
+class RunCheckpoint(ModelCheckpoint):
+    """Lightning's ``ModelCheckpoint`` with ``last.ckpt`` always the latest state.
+
+    Lightning 2.6 writes ``last.ckpt`` only at a validation that also saved a top-k checkpoint,
+    and at the end of training only if it never wrote one: so ``last.ckpt`` stayed the best
+    state, a finished run's final weights were never saved, and a rerun resumed from the best
+    step and trained again. Here ``last.ckpt`` is also written after every validation that did
+    not improve and when training ends, so a rerun of a finished run finds it finished.
+    """
+
+    # Right after Lightning's own saves of the same hook (validation end, or train epoch end when
+    # it saves there), never before them: a step already saved is one Lightning skips.
+    def on_validation_end(self, trainer: Trainer, pl_module: Any) -> None:
+        super().on_validation_end(trainer, pl_module)
+        if not self._should_save_on_train_epoch_end(trainer):
+            self._write_latest(trainer)
+
+    def on_train_epoch_end(self, trainer: Trainer, pl_module: Any) -> None:
+        super().on_train_epoch_end(trainer, pl_module)
+        if self._should_save_on_train_epoch_end(trainer):
+            self._write_latest(trainer)
+
+    def on_train_end(self, trainer: Trainer, pl_module: Any) -> None:
+        super().on_train_end(trainer, pl_module)
+        self._write_latest(trainer)
+
+    def _write_latest(self, trainer: Trainer) -> None:
+        # _should_skip_saving_checkpoint: not fitting, sanity check, or this step already saved
+        if self.save_last and not self._should_skip_saving_checkpoint(trainer):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
+
 def newest_loadable_checkpoint(folder: Path) -> Path | None:
     """The most recently written ``*.ckpt`` of ``folder`` that loads (the one checkpoint reader,
     tensors memory-mapped); a truncated, unreadable or non-finite one is skipped with a warning."""
@@ -112,7 +144,7 @@ class CadReconCLI(LightningCLI):
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_lightning_class_args(ExactResume, "exact_resume")
-        parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+        parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
         parser.set_defaults({
             "checkpoint.monitor": "val/acc_cmd", "checkpoint.mode": "max",
             "checkpoint.filename": "best", "checkpoint.save_last": True,

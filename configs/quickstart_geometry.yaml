@@ -25,3 +25,7 @@ model:
     # prediction to the target (the cross-entropy pays the same for a miss by 2 codes as by 200)
     - {name: cad, weight: 1.0, init_args: {args_weight: 2.0, args_sigma: 1.0, args_l1_weight: 5.0}}
     - {name: camera, weight: 1.0}
+  # the program memory: the decoder reads the training program whose views look most like the
+  # input's (a sample never gets its own in training) and copies or edits it; on the harness of
+  # benchmarks/results/geometry.md it took the median CD from retrieval's 0.163 to 0.096
+  program_memory: true

@@ -85,6 +85,20 @@ def _final_state(run_dir: Path) -> dict:
 
 
 @pytest.mark.slow
+def test_last_checkpoint_is_the_final_state_when_the_best_came_earlier(tiny_shards, tmp_path):
+    """The best checkpoint is the first validation's (monitoring ``step``, lower is better), so
+    only the latest-state rule writes ``last.ckpt`` later; a rerun then finds the run finished."""
+    total = 20  # epochs of 8 batches: the best (first) at step 8, training ends mid-epoch at 20
+    steps = [f"--trainer.max_steps={total}", "--checkpoint.monitor=step", "--checkpoint.mode=min"]
+    _run(_fit_command(tiny_shards, tmp_path, *steps))
+    best = torch.load(tmp_path / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
+    assert 0 < best["global_step"] < total
+    assert _final_state(tmp_path)["global_step"] == total
+    rerun = _run(_fit_command(tiny_shards, tmp_path, *steps))
+    assert "resuming from" in rerun.stderr and _final_state(tmp_path)["global_step"] == total
+
+
+@pytest.mark.slow
 def test_killed_fit_resumes_exactly(tiny_shards, tmp_path):
     """SIGKILL a run after its first mid-epoch checkpoints, resume it from the newest complete one,
     and compare with a run that was never interrupted: same global step, same weights."""

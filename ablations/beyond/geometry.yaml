@@ -19,8 +19,10 @@ table:
       variant: spatial_rays
     - label: + full tuning
       variant: spatial_rays_full
-    - label: + camera loss on the patches, expected-code L1 (configs/quickstart_geometry.yaml)
+    - label: + camera loss on the patches, expected-code L1
       variant: geometry
+    - label: + program memory, the retrieved program copied and edited (configs/quickstart_geometry.yaml)
+      variant: memory
 variants:
   pooled:
     train: {}
@@ -36,10 +38,14 @@ variants:
       <<: *spatial_rays
       model.finetune: full
   geometry:
-    train:
+    train: &geometry
       <<: *spatial_rays_full
       model.camera_decoder_input: patches
       model.losses:
         - {name: cad, weight: 1.0, init_args: {args_weight: 2.0, args_sigma: 1.0, args_l1_weight: 5.0}}
         - {name: camera, weight: 1.0}
+  memory:
+    train:
+      <<: *geometry
+      model.program_memory: true
 gallery: geometry

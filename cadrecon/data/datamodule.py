@@ -16,13 +16,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from cadrecon.data.batch import collate_items, images_to_float, sample_to_item
+from cadrecon.data.batch import ModelSample, collate_items, images_to_float, sample_to_item
 from cadrecon.data.reading import (
     RemoteOptions,
     ShardError,
     ShardReader,
     SplitShards,
     current_reader_slot,
+    decode_sample,
     distributed_rank_world,
     frame_count,
 )
@@ -246,6 +247,12 @@ class ShardDataModule(pl.LightningDataModule):
         """The reader of ``split``'s shards, as the manifest lists them."""
         shards = SplitShards.from_manifest(self.root, split, self.remote)
         return ShardReader(shards, self.hparams.lenient, self.hparams.verify_checksums, self.remote)
+
+    def samples(self, split: str) -> Iterator[ModelSample]:
+        """Every sample of ``split`` in shard order with all its frames (what the model's program
+        memory indexes; every rank reads the whole split)."""
+        for raw in self.shard_reader(split).eval_samples():
+            yield decode_sample(raw, frames=None, depth=False)
 
     def train_stream(self, epoch: int = 0, skip_batches: int = 0) -> TrainStream:
         """The training stream of this rank (``batches_per_rank`` equal on every rank)."""

@@ -10,6 +10,10 @@ For each test model, the training program whose views look most like the test vi
   (cosine), averaged over the test views. Orbits start at random azimuths, so matching each test
   view to its best view of the training orbit makes the score independent of where either
   orbit started.
+
+The thumbnail and the match are :mod:`cadrecon.models.program_memory`'s, the memory a model can
+retrieve from (``model.program_memory``), so the baseline and the model's retrieval are one
+lookup; the baseline keeps every stored view in float.
 """
 
 from __future__ import annotations
@@ -21,14 +25,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-THUMBNAIL = 28
+from cadrecon.models.program_memory import THUMBNAIL, model_similarity, view_thumbnails
 
 
 def view_embeddings(images: np.ndarray | torch.Tensor, size: int = THUMBNAIL) -> torch.Tensor:
     """(V, H, W, 3) uint8 views -> (V, size * size) unit-norm thumbnails (module doc)."""
-    x = torch.as_tensor(np.asarray(images)).float().mean(-1)  # (V, H, W) grayscale
-    x = F.adaptive_avg_pool2d((255.0 - x)[:, None], size)[:, 0]  # (V, size, size), background 0
-    return F.normalize(x.flatten(1), dim=1)
+    return F.normalize(view_thumbnails(images, size), dim=1)
 
 
 class ViewRetrieval:
@@ -49,10 +51,8 @@ class ViewRetrieval:
 
     def nearest(self, views: np.ndarray | torch.Tensor) -> int:
         """(S, H, W, 3) uint8 query views -> the index of the nearest training model."""
-        similarity = view_embeddings(views, self.size) @ self.embeddings.T  # (S, total views)
-        best = torch.full((len(similarity), len(self.programs)), -2.0)
-        best.scatter_reduce_(1, self.owners.expand_as(similarity), similarity, reduce="amax")  # (S, models)
-        return int(best.mean(0).argmax())
+        query = view_embeddings(views, self.size)[None]  # (1, S, D)
+        return int(model_similarity(query, self.embeddings, self.owners, len(self.programs))[0].argmax())
 
 
 def score_retrieval(retrieval: ViewRetrieval, batches: Iterable[Mapping[str, Any]], workers: int, seed: int,

@@ -73,12 +73,20 @@ def read_checkpoint_file(path: str | Path, mmap: bool = False, map_location: Any
     return checkpoint
 
 
-def state_dict_mismatch(expected: Mapping[str, torch.Tensor], state: Mapping[str, torch.Tensor]) -> str | None:
+def data_sized_prefixes(module: torch.nn.Module) -> tuple[str, ...]:
+    """State-dict prefixes of ``module``'s parts whose buffers the run's data sizes (a part with
+    ``sized_by_data = True``: the program memory holds as many programs as the training split)."""
+    return tuple(f"{name}." for name, part in module.named_modules() if getattr(part, "sized_by_data", False))
+
+
+def state_dict_mismatch(expected: Mapping[str, torch.Tensor], state: Mapping[str, torch.Tensor],
+                        data_sized: tuple[str, ...] = ()) -> str | None:
     """How ``state`` differs from a model's ``expected`` state dict (missing, unexpected, reshaped
-    keys), None when it fits."""
+    keys; a key under a ``data_sized`` prefix may have any shape), None when it fits."""
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
-    reshaped = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
+    reshaped = sorted(k for k in set(expected) & set(state)
+                      if expected[k].shape != state[k].shape and not (data_sized and k.startswith(data_sized)))
     parts = [f"{len(names)} {what} (first: {names[0]})" for what, names in
              (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped)) if names]
     return "; ".join(parts) + " keys" if parts else None
@@ -87,7 +95,7 @@ def state_dict_mismatch(expected: Mapping[str, torch.Tensor], state: Mapping[str
 def check_state_dict(path: str | Path, checkpoint: Mapping[str, Any], module: torch.nn.Module) -> None:
     """The checkpoint's weights are those of ``module``'s architecture; CheckpointFileError
     ``<file>: the weights of another model: ...`` otherwise."""
-    mismatch = state_dict_mismatch(module.state_dict(), checkpoint["state_dict"])
+    mismatch = state_dict_mismatch(module.state_dict(), checkpoint["state_dict"], data_sized_prefixes(module))
     if mismatch:
         raise CheckpointFileError(f"{path}: the weights of another model: state_dict does not match the "
                                   f"configured model: {mismatch}")

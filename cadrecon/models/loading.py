@@ -80,7 +80,7 @@ def load_run(checkpoint: str | Path, **overrides: Any) -> TrainedRun:
     :class:`RunLoadError` naming the file for anything that does not fit."""
     import torch
 
-    from cadrecon.models.checkpoint_io import state_dict_mismatch
+    from cadrecon.models.checkpoint_io import data_sized_prefixes, state_dict_mismatch
 
     path = Path(checkpoint)
     saved = read_checkpoint(path)
@@ -93,7 +93,7 @@ def load_run(checkpoint: str | Path, **overrides: Any) -> TrainedRun:
     state = saved["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise RunLoadError(f"checkpoint {checkpoint}: 'state_dict' is not a mapping of names to tensors")
-    mismatch = state_dict_mismatch(module.state_dict(), state)
+    mismatch = state_dict_mismatch(module.state_dict(), state, data_sized_prefixes(module))
     if mismatch:
         raise RunLoadError(f"checkpoint {checkpoint}: state_dict does not match the model its hyper_parameters "
                            f"describe: {mismatch} (the weights of another model)")

@@ -35,8 +35,11 @@ from cadrecon.models.camera_condition import (
 from cadrecon.models.decoder import ProgramLogits, SequenceDecoder
 from cadrecon.models.finetune import apply_finetuning, parameter_counts
 from cadrecon.models.losses import LossSet
+from cadrecon.models.program_memory import ProgramMemory
 
 log = logging.getLogger(__name__)
+
+COPY_HEAD = "decoder.copy."  # the decoder's RetrievedProgramCopy, there with model.program_memory
 
 
 class NonFiniteLossError(RuntimeError):
@@ -70,6 +73,8 @@ class CadReconModule(pl.LightningModule):
             architecture (a ``cadrecon fit`` checkpoint), or ``cadrecon:NAME`` for one shipped in
             ``cadrecon/priors/``; loaded strictly, weights only. A run trained on other programs
             hands its model on this way (the quickstart starts from ``cadrecon:quickstart_model``).
+            The one part it may lack is the copy head of ``program_memory`` (a starting point
+            trained without a memory): that starts from its initialisation, which copies.
         finetune: ``lora`` (paper), ``full`` (SFT) or ``frozen``.
         lora_rank / lora_alpha / lora_dropout / lora_targets: LoRA settings (targets: module
             name suffixes or a regex; None keeps the fine-tuning module's default).
@@ -87,6 +92,11 @@ class CadReconModule(pl.LightningModule):
             its pixel's ray, and the decoder's memory the rig (look-at point and distance), so
             the cameras reach the program; needs ``camera_input``.
         camera_rays_kwargs: arguments of :class:`CameraRayEmbedding` (``reference_frame``, ...).
+        program_memory: retrieve, for every input, the training program whose views look most
+            like its views (:mod:`cadrecon.models.program_memory`, beyond the paper) and hand it
+            to the decoder to copy and edit (``SequenceDecoder(retrieved_program=True)``); the
+            memory is built from the training split when a fit starts and saved with the run.
+        program_memory_kwargs: arguments of :class:`ProgramMemory` (``index_views``, ...).
         aggregator: registered cross-view aggregator (``attention``, ``mean``, ``max``).
         aggregator_kwargs: its arguments beyond input/latent sizes.
         latent_dim: size of the global latent z.
@@ -126,6 +136,8 @@ class CadReconModule(pl.LightningModule):
         camera_decoder_input: str = "camera_slot",
         camera_rays: bool = False,
         camera_rays_kwargs: dict[str, Any] | None = None,
+        program_memory: bool = False,
+        program_memory_kwargs: dict[str, Any] | None = None,
         aggregator: str = "attention",
         aggregator_kwargs: dict[str, Any] | None = None,
         latent_dim: int = 256,
@@ -183,7 +195,12 @@ class CadReconModule(pl.LightningModule):
                              f"decoder_kwargs.memory_tokens={memory_tokens} turns one latent vector into tokens")
         self.camera_rays = (CameraRayEmbedding(feature_dim, latent_dim, **(camera_rays_kwargs or {}))
                             if camera_rays else None)
-        self.decoder = SequenceDecoder(latent_dim=latent_dim, **(decoder_kwargs or {}))
+        if "retrieved_program" in (decoder_kwargs or {}):
+            raise ValueError("decoder_kwargs.retrieved_program is set by model.program_memory (the decoder reads "
+                             "a retrieved program exactly when there is a memory to retrieve it from)")
+        self.program_memory = ProgramMemory(**(program_memory_kwargs or {})) if program_memory else None
+        self.decoder = SequenceDecoder(latent_dim=latent_dim, retrieved_program=program_memory,
+                                       **(decoder_kwargs or {}))
         terms = losses if losses is not None else [{"name": "cad", "weight": 1.0},
                                                     {"name": "camera", "weight": 1.0}]
         if not camera_decoder:
@@ -200,6 +217,13 @@ class CadReconModule(pl.LightningModule):
         path = shipped_prior(source) if source.startswith(SHIPPED_SCHEME) else Path(source)
         state = read_checkpoint_file(path)["state_dict"]
         missing, unexpected = self.load_state_dict(state, strict=False)
+        # A starting point trained without a program memory has no copy head: it starts at its
+        # initialisation, which writes the retrieved program (SequenceDecoder's copy), and
+        # every other weight still has to match.
+        fresh_copy = [k for k in missing if k.startswith(COPY_HEAD)]
+        if fresh_copy and not any(k.startswith(COPY_HEAD) for k in state):
+            missing = [k for k in missing if not k.startswith(COPY_HEAD)]
+            log.info("init_checkpoint %s has no copy head: it starts from its initialisation", source)
         if missing or unexpected:
             raise ValueError(f"init_checkpoint {source}: not this model's weights (missing {sorted(missing)[:4]}, "
                              f"unexpected {sorted(unexpected)[:4]} of {len(missing)} / {len(unexpected)} keys)")
@@ -226,16 +250,21 @@ class CadReconModule(pl.LightningModule):
             aggregated = self.aggregator(patches + rays, view_mask)
         else:
             aggregated = self.aggregator(patches, view_mask)
+        retrieved = None
+        if self.program_memory is not None:  # never a sample's own program (module doc of program_memory)
+            retrieved = self.program_memory(images, view_mask, exclude=batch.get("id"))  # (B, 60, 17)
         if aggregated.tokens is not None:
             tokens, bias = aggregated.tokens, aggregated.token_bias
             if rig is not None:  # the rig token, read with no bias
                 tokens = torch.cat([tokens, rig[:, None]], dim=1)
                 bias = torch.cat([bias, bias.new_zeros(bias.shape[0], 1)], dim=1)
-            logits: ProgramLogits = self.decoder(tokens=tokens, token_bias=bias)
+            logits: ProgramLogits = self.decoder(tokens=tokens, token_bias=bias, retrieved=retrieved)
         else:
-            logits = self.decoder(aggregated.latent if rig is None else aggregated.latent + rig)
+            logits = self.decoder(aggregated.latent if rig is None else aggregated.latent + rig, retrieved=retrieved)
         out = {"command_logits": logits.command_logits, "args_logits": logits.args_logits,
                "view_weights": aggregated.view_weights}
+        if retrieved is not None:
+            out["retrieved"] = retrieved
         if self.camera_head is not None:
             camera_features = (features[:, :, 0] if self.hparams.camera_decoder_input == "camera_slot"
                                else features[:, :, patch_start:].mean(2))
@@ -286,7 +315,30 @@ class CadReconModule(pl.LightningModule):
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
+    def build_program_memory(self, force: bool = False) -> None:
+        """Fill the program memory from the DataModule's training split: always when a fit starts
+        (the memory is this run's training programs), otherwise only if it is empty (a model
+        evaluated without a checkpoint that carries one)."""
+        if self.program_memory is None or (len(self.program_memory) and not force):
+            return
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if datamodule is None or not hasattr(datamodule, "samples"):
+            raise RuntimeError("model.program_memory needs the training programs: give the run a shard "
+                               "DataModule, or a checkpoint of a run that had a memory")
+        self.program_memory.build(datamodule.samples("train"))
+        log.info("program memory: %d training programs", len(self.program_memory))
+
+    def on_validation_start(self) -> None:
+        self.build_program_memory()
+
+    def on_test_start(self) -> None:
+        self.build_program_memory()
+
+    def on_predict_start(self) -> None:
+        self.build_program_memory()
+
     def on_fit_start(self) -> None:
+        self.build_program_memory(force=True)
         counts = parameter_counts(self)
         backbone_counts = parameter_counts(self.backbone)
         log.info("parameters: %s trainable of %s (backbone %s of %s)", f"{counts['trainable']:,}",
