@@ -1,5 +1,8 @@
-"""The README's snippets for adding a registry entry run as written: each registers its entry,
-and the entry builds from its registry (a renamed registry, import or base class fails here)."""
+"""The README and the pages it links stay usable: the snippets for adding a registry entry
+(docs/extending.md, linked from the README) run as written, each registering its entry, and the
+entry builds from its registry (a renamed registry, import or base class fails here); every
+relative link of the README and of docs/*.md names a file that exists (and a heading there, for
+a link with an anchor)."""
 
 from __future__ import annotations
 
@@ -9,8 +12,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-HEADING = "### Adding a backbone"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+EXTENDING = ROOT / "docs" / "extending.md"
+HEADING = "## Adding a backbone"
 
 # After the snippets: build every entry they add, and report each family's names.
 BUILD_EACH = """
@@ -29,7 +34,7 @@ print(json.dumps(built))
 
 
 def extension_snippets() -> str:
-    section = README.read_text().split(HEADING, 1)[1]
+    section = EXTENDING.read_text().split(HEADING, 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.DOTALL).group(1)
 
 
@@ -42,3 +47,40 @@ def test_readme_extension_snippets_register_and_build(tmp_path: Path) -> None:
         "backbone": "MyBackbone", "aggregator": "MedianAggregator", "selection": "FarthestCameras",
         "loss": "ChamferLoss", "source": "ABCSource", "renderer": "MyRenderer",
         "metric": "MaxChamfer"}
+
+
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+FENCE = re.compile(r"^```.*?^```", re.DOTALL | re.MULTILINE)
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def _anchors(path: Path) -> set[str]:
+    text = FENCE.sub("", path.read_text())
+    return {_anchor(line.lstrip("#")) for line in text.splitlines() if re.match(r"#{1,6} ", line)}
+
+
+def test_the_readme_links_the_pages_it_moved_out():
+    text = README.read_text()
+    for page in ("docs/extending.md", "docs/cli.md", "docs/architecture.md", "docs/protocols.md",
+                 "docs/formats.md", "benchmarks/results/quickstart.md"):
+        assert f"]({page}" in text, page
+
+
+def test_every_relative_link_of_the_readme_and_docs_resolves():
+    broken = []
+    for page in [README, *sorted((ROOT / "docs").glob("*.md"))]:
+        for target in LINK.findall(FENCE.sub("", page.read_text())):
+            if re.match(r"[a-z]+:", target):  # https:, mailto:
+                continue
+            path, _, anchor = target.partition("#")
+            file = (page.parent / path).resolve() if path else page
+            if not file.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such file)")
+            elif anchor and file.suffix == ".md" and anchor not in _anchors(file):
+                broken.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
+    assert not broken, broken
