@@ -36,6 +36,7 @@ from cadrecon.models.checkpoint_io import (
     WeightsOnlyCheckpointIO,
     check_lightning_keys,
     check_loop_state,
+    check_optimizer_states,
     check_state_dict,
     read_checkpoint_file,
 )
@@ -154,7 +155,17 @@ class CadReconCLI(LightningCLI):
                                  "(default: resume from the newest loadable one)")
 
     def instantiate_trainer(self, **kwargs: Any) -> Trainer:
-        trainer = super().instantiate_trainer(**kwargs)
+        """The Trainer, with a value Lightning refuses as it builds it (``--trainer.devices=0``, an
+        accelerator this machine lacks, an unknown strategy) a :class:`ConfigError`
+        ``trainer: <what>``, not a traceback."""
+        try:
+            trainer = super().instantiate_trainer(**kwargs)
+        except Exception as error:  # noqa: BLE001 - Lightning raises MisconfigurationException, ValueError, ...
+            if isinstance(error, (CheckpointFileError, ConfigError)):
+                raise
+            # the key that holds the refused value where one does (as for the model), else "trainer:"
+            what = one_line(str(error))
+            raise ConfigError(self._locate_value(what, unlocated=f"trainer: {what}")) from error
         # Every restore goes through the strategy's CheckpointIO: ours loads weights only.
         trainer.strategy.checkpoint_io = WeightsOnlyCheckpointIO()
         checkpoints = trainer.checkpoint_callback
@@ -197,15 +208,17 @@ class CadReconCLI(LightningCLI):
             what = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
             raise ConfigError(self._locate_value(one_line(str(what)))) from error
 
-    def _locate_value(self, what: str) -> str:
+    def _locate_value(self, what: str, unlocated: str | None = None) -> str:
         """``<file>: <key>: <what>`` for a refused value that ``what`` quotes (``'nope'``) and
-        one key of the config holds; otherwise ``<the config files>: ... <what>``."""
+        one key of the config holds; otherwise ``unlocated``, or ``<the config files>: ... <what>``."""
         quoted = set(re.findall(r"'([^']+)'", what))
         config = self.config.get(self.subcommand) if self.subcommand else self.config
         items = _flat_items(config.as_dict() if hasattr(config, "as_dict") else dict(config))
         # the key whose value is quoted (an unknown name), or whose name is (an unexpected argument)
         keys = [key for key, value in items if isinstance(value, str) and value in quoted] \
             or [key for key, _ in items if key.rsplit(".", 1)[-1] in quoted]
+        if len(keys) != 1 and unlocated is not None:
+            return unlocated
         if len(keys) != 1:
             files = ", ".join(_config_files(self._argv)) or "the command line"
             return f"{files}: the configured classes cannot be built: {what}"
@@ -220,6 +233,8 @@ class CadReconCLI(LightningCLI):
             loop = f"{self.subcommand or 'fit'}_loop"
             check_loop_state(ckpt_path, checkpoint, loop, getattr(self.trainer, loop).state_dict())
             check_state_dict(ckpt_path, checkpoint, self.model)
+            if resume:
+                check_optimizer_states(ckpt_path, checkpoint, self.model)
 
     def fit(self, model, ckpt_path: str | None = None, **kwargs: Any) -> None:
         """``trainer.fit``, resuming by default (module doc); the shards' manifest is read first,

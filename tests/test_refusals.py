@@ -359,3 +359,106 @@ def test_a_bad_rerun_of_cad_vectorize_keeps_the_good_output_and_says_so(deepcad_
     assert run_cli(["cad", "vectorize", str(source), "-o", str(out)], capsys)[0] == 1
     entry = json.loads((out / "report.json").read_text())["0000/00000061"]
     assert (out / "00000061.npy").is_file() and entry["status"] == "ok" and entry["rerun"]["status"] == "failed"
+
+
+# ------------------------------- 2. a resumed fit refuses an optimizer state of another model
+@pytest.fixture(scope="module")
+def good_optimizer_state(tmp_path_factory) -> dict:
+    """The state dict of the optimizer the tests' tiny model trains with (no step taken yet)."""
+    from cadrecon.train import run_lightning_cli
+
+    folder = tmp_path_factory.mktemp("optimizer")
+    cli = run_lightning_cli([*CONFIGS, f"--data.root={folder}", "--trainer.logger=false",
+                             f"--trainer.default_root_dir={folder}"], run=False)
+    params = [p for p in cli.model.parameters() if p.requires_grad]
+    state = torch.optim.Adam(params).state_dict()
+    first = params[0]
+    state["state"] = {0: {"step": torch.tensor(1.0), "exp_avg": torch.zeros_like(first),
+                          "exp_avg_sq": torch.zeros_like(first)}}
+    return state
+
+
+@pytest.mark.timeout(240)
+def test_fit_refuses_a_damaged_optimizer_state_before_training(good_checkpoint, good_optimizer_state, tmp_path,
+                                                               capsys):
+    good = good_optimizer_state
+    groups = good["param_groups"]
+    damaged = {
+        "tensor": [torch.zeros(3, 5)],
+        "shape": [{**good, "state": {0: {**good["state"][0], "exp_avg": torch.zeros(3, 5)}}}],
+        "no_state": [{"param_groups": groups}],
+        "no_groups": [{"state": good["state"]}],
+        "fewer_params": [{**good, "param_groups": [{**groups[0], "params": groups[0]["params"][1:]}]}],
+        "unknown_param": [{**good, "state": {10 ** 6: good["state"][0]}}],
+        "two": [good, good],
+    }
+    checkpoint = torch.load(good_checkpoint, weights_only=True)
+    base = ["fit", *CONFIGS, f"--data.root={tmp_path / 'no-shards'}", "--trainer.logger=false",
+            f"--trainer.default_root_dir={tmp_path / 'run'}"]
+    for name, states in damaged.items():
+        path = tmp_path / f"{name}.ckpt"
+        torch.save({**checkpoint, "optimizer_states": states}, path)
+        code, err = run_cli([*base, f"--ckpt_path={path}"], capsys)
+        assert code == 2, (name, err[-3000:])
+        line = one_error_line(err, "fit")
+        assert line.startswith(f"cadrecon fit: error: {path}: the optimizer state does not match the model: "), \
+            (name, line)
+    # the optimizer's own state passes, and fit fails on the missing shards instead
+    path = tmp_path / "good.ckpt"
+    torch.save({**checkpoint, "optimizer_states": [good]}, path)
+    code, err = run_cli([*base, f"--ckpt_path={path}"], capsys)
+    assert code == 2 and "no-shards" in one_error_line(err, "fit"), err[-3000:]
+
+
+# --------------------------------------- 6. a Trainer that cannot be built is one line, not a traceback
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("option, message", [
+    ("--trainer.devices=0", "devices"),
+    ("--trainer.strategy=nope", "nope"),
+    ("--trainer.accelerator=gpu", "gpu"),
+])
+def test_a_trainer_that_cannot_be_built_is_one_line(option, message, tmp_path, capsys):
+    if option.endswith("=gpu") and torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    code, err = run_cli(["fit", *CONFIGS, f"--data.root={tmp_path / 'no-shards'}", "--trainer.logger=false",
+                         f"--trainer.default_root_dir={tmp_path / 'run'}", option], capsys)
+    assert code == 2, err[-3000:]
+    line = one_error_line(err, "fit")
+    # "trainer: <what>", or the key that holds the refused value where Lightning's message quotes it
+    assert re.match(r"cadrecon fit: error: (trainer|the command line: trainer\.\w+): ", line), line
+    assert message in line.lower() and "Traceback" not in err, line
+
+
+# ----------------------------------------- 4. a cad_vec file longer or wider than the format
+def _cad_vec(path: Path, rows: int, width: int = 17) -> Path:
+    import h5py
+    from test_data_values import program
+
+    with h5py.File(path, "w") as fp:
+        fp["vec"] = np.resize(program().astype(np.int64), (rows, width))
+    return path
+
+
+@pytest.mark.parametrize("rows, width, message", [
+    (200_000, 17, "dataset 'vec' has 200000 rows; DeepCAD's format holds at most 60 (shape (200000, 17))"),
+    (61, 17, "dataset 'vec' has 61 rows; DeepCAD's format holds at most 60 (shape (61, 17))"),
+    (4, 18, "dataset 'vec' is int64 (4, 18), expected int (N, 17)"),
+])
+def test_a_cad_vec_file_beyond_the_format_is_refused_naming_file_and_shape(rows, width, message, tmp_path,
+                                                                          capsys):
+    import json
+
+    from cadrecon.cad.deepcad_io import read_cad_vec, read_vector_file
+    from cadrecon.cad.errors import MalformedSource
+
+    path = _cad_vec(tmp_path / "00000001.h5", rows, width)
+    for reader in (read_cad_vec, read_vector_file):
+        with pytest.raises(MalformedSource) as caught:
+            reader(path)
+        assert caught.value.source == str(path) and message in str(caught.value), str(caught.value)
+    # cad build records it as the model's failure, the file and shape named
+    out = tmp_path / "built"
+    code, err = run_cli(["cad", "build", str(path), "-o", str(out)], capsys)
+    assert code == 1, err[-3000:]
+    reason = json.loads((out / "report.json").read_text())["00000001"]["reason"]
+    assert message in reason, reason

@@ -112,7 +112,8 @@ def _read_int_dataset(fp: h5py.File, name: str, source: str, max_rows: int | Non
     if shape is None or len(shape) != 2 or shape[1] != ROW_WIDTH or dtype.kind not in "iu":
         raise MalformedSource(f"dataset {name!r} is {dtype} {shape}, expected int (N, {ROW_WIDTH})", source=source)
     if max_rows is not None and shape[0] > max_rows:
-        raise MalformedSource(f"dataset {name!r} has {shape[0]} rows; DeepCAD's format holds at most {max_rows}",
+        raise MalformedSource(f"dataset {name!r} has {shape[0]} rows; DeepCAD's format holds at most {max_rows} "
+                              f"(shape {tuple(shape)})",
                               source=source)
     return _checked_codes(dataset[()].astype(np.int64), f"dataset {name!r}", source)
 
@@ -125,9 +126,11 @@ def _open_h5(path: PathLike) -> h5py.File:
 
 
 def read_cad_vec(path: PathLike) -> np.ndarray:
-    """(N, 17) int64 from a ``cad_vec`` h5 file (dataset ``"vec"``)."""
+    """(N, 17) int64 from a ``cad_vec`` h5 file (dataset ``"vec"``); a file of more rows than
+    DeepCAD's format holds (json2vec skips longer models) or another row width is refused from
+    its header, before it is read."""
     with _open_h5(path) as fp:
-        return _read_int_dataset(fp, "vec", str(path))
+        return _read_int_dataset(fp, "vec", str(path), MAX_TOTAL_LEN)
 
 
 VECTOR_SUFFIXES = (".npy", ".h5")

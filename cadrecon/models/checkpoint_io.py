@@ -101,6 +101,58 @@ def check_state_dict(path: str | Path, checkpoint: Mapping[str, Any], module: to
                                   f"configured model: {mismatch}")
 
 
+def _optimizer_mismatch(states: Any, params: list[tuple[str, torch.Tensor]]) -> str | None:
+    """How ``states`` (a checkpoint's ``optimizer_states``) differs from the state dicts of
+    optimizers over ``params`` (the module's trainable parameters, in order, each optimized by
+    one optimizer), None when it fits. A state tensor of more than one element has its
+    parameter's shape (Adam's moments, SGD's momentum); scalars (``step``) may be anything."""
+    position = 0  # the trainable parameter that optimizer i's parameter 0 is
+    for i, state in enumerate(states):
+        where = f"optimizer_states[{i}]"
+        if not isinstance(state, Mapping):
+            return f"{where} is a {type(state).__name__}, not an optimizer's state dict"
+        for key, kinds in (("state", (Mapping,)), ("param_groups", (list, tuple))):
+            if key not in state:
+                return f"{where} lacks {key!r}"
+            if not isinstance(state[key], kinds):
+                return f"{where}[{key!r}] is a {type(state[key]).__name__}"
+        indices: list[Any] = []
+        for g, group in enumerate(state["param_groups"]):
+            if not isinstance(group, Mapping) or not isinstance(group.get("params"), (list, tuple)):
+                return f"{where}['param_groups'][{g}] is not a parameter group (no 'params' list)"
+            indices += list(group["params"])
+        if position + len(indices) > len(params):
+            return (f"{where} optimizes {position + len(indices)} parameters in all, the model trains "
+                    f"{len(params)}")
+        slot = {index: position + n for n, index in enumerate(indices) if isinstance(index, int)}
+        for index, values in state["state"].items():
+            if index not in slot:
+                return f"{where}['state'] holds parameter {index!r}, which no parameter group has"
+            if not isinstance(values, Mapping):
+                return f"{where}['state'][{index!r}] is a {type(values).__name__}, not a mapping"
+            name, param = params[slot[index]]
+            for key, value in values.items():
+                if isinstance(value, torch.Tensor) and value.numel() > 1 and value.shape != param.shape:
+                    return (f"{where}['state'][{index!r}][{key!r}] has shape {tuple(value.shape)}, its parameter "
+                            f"{name} {tuple(param.shape)}")
+        position += len(indices)
+    if states and position != len(params):
+        return f"optimizer_states optimize {position} parameters, the model trains {len(params)}"
+    return None
+
+
+def check_optimizer_states(path: str | Path, checkpoint: Mapping[str, Any], module: torch.nn.Module) -> None:
+    """The checkpoint's ``optimizer_states`` (what a resumed ``fit`` loads into its optimizers) are
+    those of optimizers over ``module``'s trainable parameters; CheckpointFileError ``<file>: the
+    optimizer state does not match the model: ...`` otherwise. None saved (``[]``): nothing is
+    restored, nothing to check. Checked before any work: torch would only fail at the first step."""
+    states = checkpoint.get("optimizer_states") or []
+    params = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
+    mismatch = _optimizer_mismatch(states, params)
+    if mismatch:
+        raise CheckpointFileError(f"{path}: the optimizer state does not match the model: {mismatch}")
+
+
 LIGHTNING_KEYS = ("pytorch-lightning_version",)  # every restore by a Trainer reads it
 RESUME_KEYS = ("epoch", "global_step", "loops", "optimizer_states", "lr_schedulers")  # and a resumed fit these
 
