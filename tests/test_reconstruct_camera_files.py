@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 
 import numpy as np
 import pytest
@@ -298,3 +299,49 @@ def test_a_deeply_nested_camera_file_is_a_clear_error(tmp_path):
     path.write_text("[" * 100000 + "]" * 100000)
     with pytest.raises(ReconstructError, match=r"cameras.json: JSON nested too deeply"):
         read_camera_file(str(path))
+
+
+def _video_and_indexed_cameras(tmp_path, indices, frames=30):
+    """A ``frames``-frame mp4 and cadrecon's camera JSON naming the video's frames by ``indices``."""
+    from test_reconstruct_views import write_video
+
+    write_video(tmp_path / "clip.mp4", [np.full((32, 48, 3), 8 * (i % 30), np.uint8) for i in range(frames)])
+    K, E = known_cameras(views=len(indices))
+    path = write_ours(tmp_path / "cams.json", K, E)
+    data = json.loads(path.read_text())
+    for entry, index in zip(data["frames"], indices):
+        entry["index"] = index
+    path.write_text(json.dumps(data))
+    return tmp_path / "clip.mp4", path
+
+
+@pytest.mark.parametrize("indices, message", [
+    # issue #24 case 1: past the last frame, or negative
+    ([0, 10, 40], r"frame index 40 is past the last frame of video .*clip\.mp4 \(30 frames, 0\.\.29\)"),
+    ([0, 31, 35, 40], r"frame index 31 \(and 2 more, up to 40\) is past the last frame .* \(30 frames, 0\.\.29\)"),
+    ([0, -1, 5], r"frames\[1\]: 'index' must be a non-negative integer, got -1"),
+    # issue #24 case 2: 1-based frame numbers (the largest is the frame count), timestamps in ms
+    (list(range(1, 31)), r"frame index 30 is past the last frame .*: frames are counted from 0"),
+    ([round(1000 * i / 30) for i in range(0, 30, 3)],
+     r"frame index 100 \(and 8 more, up to 900\) is past the last frame .* not timestamps"),
+], ids=["past-the-end", "several-past-the-end", "negative", "one-based", "milliseconds"])
+def test_video_frame_indices_that_do_not_fit_the_video_are_refused_first(tmp_path, capsys, monkeypatch,
+                                                                          indices, message):
+    """Issue #24 "Bad input": with --video, every camera index must be a frame of the video, counted
+    from 0; refused in one line naming the camera file and the index, before the checkpoint is
+    loaded (it does not even exist here) or any frame is decoded."""
+    from cadrecon.reconstruct.pipeline import main
+
+    def no_decoding(path):
+        raise AssertionError("frames decoded before the camera indices were checked")
+
+    monkeypatch.setattr("cadrecon.reconstruct.inputs._decoded_frames", no_decoding)
+    video, cameras = _video_and_indexed_cameras(tmp_path, indices)
+    with pytest.raises(SystemExit) as exit_:
+        main(["--ckpt", str(tmp_path / "missing.ckpt"), "--video", str(video), "--cameras", str(cameras),
+              "-o", str(tmp_path / "out")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"cadrecon reconstruct: error: camera file {cameras}"), err
+    assert re.search(message, err), err

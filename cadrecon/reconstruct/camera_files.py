@@ -454,13 +454,41 @@ def cameras_for_images(camera_file: CameraFile, paths: Sequence[str]) -> list[Fr
     return chosen
 
 
-def cameras_for_video(camera_file: CameraFile) -> dict[int, FrameCamera]:
-    """Frame number -> camera; only index-named cameras can name video frames."""
+def cameras_for_video(camera_file: CameraFile, frame_count: int | None = None,
+                      video: str | None = None) -> dict[int, FrameCamera]:
+    """Frame number -> camera; only index-named cameras can name video frames. With
+    ``frame_count`` (the video's, as ffmpeg counts it), every index must be one of its frames,
+    counted from 0: a ReconstructError names the camera file and the first index that is not."""
     if camera_file.keyed_by != "index":
         raise ReconstructError(f"camera file {camera_file.path} ({camera_file.format}) names its frames by file; "
                                f"with --video, use cadrecon's JSON with \"index\" = the frame number, or extract "
                                f"the frames as images and pass --images")
+    if frame_count is not None:
+        _check_video_indices(camera_file, frame_count, video)
     return dict(camera_file.cameras)
+
+
+def _check_video_indices(camera_file: CameraFile, frame_count: int, video: str | None) -> None:
+    """Every index a frame of a ``frame_count``-frame video: 0..frame_count-1 (module doc). The
+    largest equal to the count is the sign of 1-based frame numbers; far beyond, of timestamps."""
+    indices = sorted(camera_file.cameras)
+    last = frame_count - 1
+    where = f"camera file {camera_file.path}"
+    negative = [i for i in indices if i < 0]  # refused when read already; kept for other readers
+    if negative:
+        raise ReconstructError(f"{where}: frame index {negative[0]} is negative: video frames are counted from 0")
+    outside = [i for i in indices if i > last]
+    if not outside:
+        return
+    more = f" (and {len(outside) - 1} more, up to {outside[-1]})" if len(outside) > 1 else ""
+    of = f"video {video}" if video else "the video"
+    if outside[-1] == frame_count:
+        why = (f"frames are counted from 0, so the largest index, {frame_count}, is the frame count "
+               f"(1-based frame numbers? subtract 1)")
+    else:
+        why = "an index is the frame's number in decoding order, counted from 0, not timestamps"
+    raise ReconstructError(f"{where}: frame index {outside[0]}{more} is past the last frame of {of} "
+                           f"({frame_count} frames, 0..{last}): {why}")
 
 
 # ------------------------------------------------------------------------------ scale

@@ -174,12 +174,15 @@ def _decoded_frames(path: str) -> Iterable[tuple[int, np.ndarray]]:
         reader.close()  # stops ffmpeg when we leave early
 
 
-def read_video(path: str, max_frames: int = MAX_FRAMES, frame_numbers: Iterable[int] | None = None) -> list[Frame]:
+def read_video(path: str, max_frames: int = MAX_FRAMES, frame_numbers: Iterable[int] | None = None,
+               frame_count: int | None = None) -> list[Frame]:
     """Up to ``max_frames`` frames of the video spread evenly over it, as :class:`Frame` s
-    (key = frame number). ``frame_numbers``: the only frames that may be chosen (those with a camera)."""
+    (key = frame number). ``frame_numbers``: the only frames that may be chosen (those with a camera);
+    ``frame_count``: :func:`video_frame_count` of ``path`` when the caller has it (counting decodes
+    the whole video once)."""
     if max_frames < 1:
         raise ReconstructError(f"max_frames must be >= 1, got {max_frames}")
-    count = video_frame_count(path)
+    count = video_frame_count(path) if frame_count is None else frame_count
     if frame_numbers is None:
         candidates = list(range(count))
     else:

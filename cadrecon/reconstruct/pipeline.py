@@ -106,7 +106,7 @@ def _frames_and_cameras(images: Sequence[str] | None, video: str | None, cameras
                         max_frames: int):
     """Candidate frames and their cameras (None without ``--cameras``), plus what describes the input."""
     from cadrecon.reconstruct.camera_files import cameras_for_images, cameras_for_video, read_camera_file
-    from cadrecon.reconstruct.inputs import evenly_spaced, image_paths, read_images, read_video
+    from cadrecon.reconstruct.inputs import evenly_spaced, image_paths, read_images, read_video, video_frame_count
 
     camera_file = read_camera_file(cameras) if cameras else None
     if images is not None:
@@ -122,8 +122,10 @@ def _frames_and_cameras(images: Sequence[str] | None, video: str | None, cameras
         stored = {p: c.image_size for p, c in zip(paths, frame_cameras or []) if c.image_size}
         frames = read_images(paths, stored)
     else:
-        by_number = cameras_for_video(camera_file) if camera_file else None
-        frames = read_video(video, max_frames, by_number.keys() if by_number else None)
+        # the camera file's indices are checked against the video's frame count before any decoding
+        count = video_frame_count(video)
+        by_number = cameras_for_video(camera_file, count, video) if camera_file else None
+        frames = read_video(video, max_frames, by_number.keys() if by_number else None, frame_count=count)
         frame_cameras = [by_number[f.key] for f in frames] if by_number else None
         source = {"kind": "video", "path": str(video)}
     camera_source = None if camera_file is None else {"path": camera_file.path, "format": camera_file.format}
