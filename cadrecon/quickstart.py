@@ -83,8 +83,10 @@ def score_constant_program(shards: Path, program: np.ndarray, workers: int, seed
     return score_predictions(batches, workers=workers, seed=seed, protocols=PROTOCOLS)
 
 
-def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> list[Any]:
-    """Predictions for the first test samples, rendered beside their input views."""
+def gallery(cli, shards: Path, n_items: int, checkpoint: str,
+            retrieved: dict[str, tuple[str, np.ndarray]] | None = None) -> list[Any]:
+    """Predictions for the first test samples, rendered beside their input views, the program
+    retrieval chose for them (``retrieved``: test id -> (training id, program)) and the GT."""
     from cadrecon.eval.report import GalleryItem
     from cadrecon.eval.visualize import render_program
 
@@ -111,6 +113,8 @@ def gallery(cli, shards: Path, n_items: int, checkpoint: str) -> list[Any]:
             view_captions=[f"frame {v}, w={w:.2f}" for v, w in zip(views, weights)],
             prediction=render_program(program, *camera, size),
             ground_truth=render_program(sample.cad, *camera, size),
+            others=[(f"retrieval: {retrieved[sample.id][0]}", render_program(retrieved[sample.id][1], *camera, size))]
+            if retrieved and sample.id in retrieved else [],
             caption=f"{len(program)} predicted rows vs {len(sample.cad)} in the GT program"))
     return items
 
@@ -244,7 +248,9 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                f"each; a toy-size VGGT-CAD trained {start} on one CPU ({names}). "
                "These numbers measure the pipeline on toy data, not the paper's setting."),
         tables=tables,
-        gallery=gallery(cli, shards, gallery_items, chosen),
+        gallery=gallery(cli, shards, gallery_items, chosen,
+                        {test_id: (train_id, retrieval.programs[retrieval.ids.index(train_id)])
+                         for test_id, train_id in retrieved.items()}),
         appendix={f"Configuration: {p.name}": p.read_text() for p in config_paths})
     paths = write_report(report, out)
     print(json.dumps({k: result[k] for k in ("model", "baseline", "retrieval")}, indent=2))

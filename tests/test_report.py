@@ -166,3 +166,18 @@ def test_gallery_names_the_run_config_it_cannot_use(tmp_path: Path) -> None:
     config.write_text("model: [unclosed\n")
     with pytest.raises(SweepDirError, match=r"config\.yaml is not valid YAML"):
         predict_gallery(config, tmp_path / "last.ckpt", 2)
+
+
+def test_a_gallery_item_shows_its_other_renders_between_the_prediction_and_the_gt(tmp_path: Path) -> None:
+    from cadrecon.eval.report import GalleryItem
+
+    image = np.full((8, 8, 3), 200, dtype=np.uint8)
+    item = GalleryItem(title="synth/1", views=[image], view_captions=["frame 0, w=1.00"], prediction=image,
+                       ground_truth=image, others=[("retrieval: synth/7", image), ("retrieval: none", None)])
+    paths = write_report(Report(title="t", gallery=[item]), tmp_path)
+    md = paths["md"].read_text()
+    order = [md.index(label) for label in ("![prediction]", "![retrieval: synth/7]", "retrieval: none: invalid",
+                                           "![ground truth]")]
+    assert order == sorted(order)
+    assert (tmp_path / "images" / "00_other0.png").is_file()
+    assert "retrieval: synth/7" in paths["html"].read_text()

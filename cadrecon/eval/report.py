@@ -70,6 +70,9 @@ class GalleryItem:
     prediction: np.ndarray | None  # (H, W, 3) uint8 render of the predicted solid, None if invalid
     ground_truth: np.ndarray | None  # (H, W, 3) uint8 render of the GT solid, None if it did not build
     caption: str = ""
+    # more renders shown between the prediction and the GT, e.g. ("retrieved: <training id>",
+    # the retrieval baseline's program): (label, image or None if it did not build)
+    others: list[tuple[str, np.ndarray | None]] = field(default_factory=list)
 
 
 @dataclass
@@ -158,12 +161,15 @@ def write_report(report: Report, out: str | Path) -> dict[str, Path]:
             rel, uri = save(view, f"{index:02d}_view{v}.png")
             md.append(f"![{caption}]({rel})")
             figures.append((uri, caption))
-        for label, image in (("prediction", item.prediction), ("ground truth", item.ground_truth)):
+        renders = [("prediction", item.prediction, "prediction"),
+                   *((label, image, f"other{k}") for k, (label, image) in enumerate(item.others)),
+                   ("ground truth", item.ground_truth, "ground_truth")]
+        for label, image, name in renders:
             if image is None:
                 md.append(f"*{label}: invalid program, no solid*")
                 figures.append((None, f"{label}: invalid"))
                 continue
-            rel, uri = save(image, f"{index:02d}_{label.replace(' ', '_')}.png")
+            rel, uri = save(image, f"{index:02d}_{name}.png")
             md.append(f"![{label}]({rel})")
             figures.append((uri, label))
         md.append("")
