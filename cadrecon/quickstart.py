@@ -214,6 +214,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
     constant = most_common_program(shards)
     baseline = score_constant_program(shards, constant, workers, seed)
     retrieval = ViewRetrieval(split_samples(shards, "train", frames=None))
+    programs_by_id = dict(zip(retrieval.ids, retrieval.programs))  # for the gallery's retrieved renders
     # the same test views (GAD's choice) as the model's
     retrieved_metrics, retrieved = score_retrieval(retrieval, cli.datamodule.test_dataloader(), workers, seed,
                                                  PROTOCOLS)
@@ -249,8 +250,7 @@ def quickstart(out: str = "runs/quickstart", models: int = 1000, seed: int = 0, 
                "These numbers measure the pipeline on toy data, not the paper's setting."),
         tables=tables,
         gallery=gallery(cli, shards, gallery_items, chosen,
-                        {test_id: (train_id, retrieval.programs[retrieval.ids.index(train_id)])
-                         for test_id, train_id in retrieved.items()}),
+                        {test_id: (train_id, programs_by_id[train_id]) for test_id, train_id in retrieved.items()}),
         appendix={f"Configuration: {p.name}": p.read_text() for p in config_paths})
     paths = write_report(report, out)
     print(json.dumps({k: result[k] for k in ("model", "baseline", "retrieval")}, indent=2))

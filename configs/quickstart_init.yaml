@@ -23,5 +23,8 @@ trainer:
         name: csv
 model:
   init_checkpoint: null
+  # the shipped starting point predates the program memory: it is the geometry path without it
+  # (the quickstart's copy head starts from its initialisation, which copies)
+  program_memory: false
 data:
   root: runs/quickstart_init/shards

@@ -220,10 +220,11 @@ class CadReconModule(pl.LightningModule):
         # A starting point trained without a program memory has no copy head: it starts at its
         # initialisation, which writes the retrieved program (SequenceDecoder's copy), and
         # every other weight still has to match.
-        fresh_copy = [k for k in missing if k.startswith(COPY_HEAD)]
-        if fresh_copy and not any(k.startswith(COPY_HEAD) for k in state):
-            missing = [k for k in missing if not k.startswith(COPY_HEAD)]
-            log.info("init_checkpoint %s has no copy head: it starts from its initialisation", source)
+        if not any(k.startswith(COPY_HEAD) for k in state):
+            kept = [k for k in missing if not k.startswith(COPY_HEAD)]
+            if len(kept) < len(missing):
+                log.info("init_checkpoint %s has no copy head: it starts from its initialisation", source)
+            missing = kept
         if missing or unexpected:
             raise ValueError(f"init_checkpoint {source}: not this model's weights (missing {sorted(missing)[:4]}, "
                              f"unexpected {sorted(unexpected)[:4]} of {len(missing)} / {len(unexpected)} keys)")

@@ -48,7 +48,7 @@ def view_thumbnails(images: np.ndarray | Tensor, size: int = THUMBNAIL) -> Tenso
     """Views -> (V, size * size) grayscale thumbnails in 0..255 with the white background at 0
     (area-averaged, not normalised). ``images``: uint8 (V, H, W, 3) as decoded, or the model's
     float (V, 3, H, W) in [0, 1]."""
-    x = torch.as_tensor(np.asarray(images) if not isinstance(images, Tensor) else images)
+    x = images if isinstance(images, Tensor) else torch.from_numpy(np.asarray(images))
     if x.dtype == torch.uint8:
         gray = x.float().mean(-1)  # (V, H, W)
     else:
@@ -147,15 +147,15 @@ class ProgramMemory(nn.Module):
         if len(self) == 0:
             raise RuntimeError("the program memory is empty: it is built from the training split when a fit "
                                "starts, or comes with a checkpoint of a run that had one")
+        if exclude is not None and len(self) == 1:
+            raise RuntimeError("the program memory holds one model: nothing is left once a sample's own "
+                               "program is excluded")
         B, S = images.shape[:2]
         query = F.normalize(view_thumbnails(images.flatten(0, 1), self.thumbnail), dim=1).view(B, S, -1)
         scores = model_similarity(query, self._unit_thumbnails(), self.owners, len(self), view_mask)  # (B, N)
         if exclude is not None:
             own = torch.tensor([sample_key(i) for i in exclude], device=scores.device)
             scores = scores.masked_fill(self.keys[None, :] == own[:, None], float("-inf"))
-            if len(self) == 1:
-                raise RuntimeError("the program memory holds one model: nothing is left once a sample's own "
-                                   "program is excluded")
         return scores.argmax(1)
 
     @torch.no_grad()
