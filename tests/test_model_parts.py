@@ -537,7 +537,8 @@ def test_expected_code_l1_is_the_distance_of_the_predicted_code() -> None:
         out = loss(torch.zeros(1, 60, 6), args_logits, cad)
         ordinal = used & loss.ordinal_args
         # the categorical arguments (b, u) add nothing; every ordinal one is `shift` codes off
-        assert float(out["args_l1"]) == pytest.approx(abs(shift) / ARGS_DIM * ordinal.sum() / used.sum(), abs=1e-6)
+        expected = abs(shift) / ARGS_DIM * float(ordinal.sum() / used.sum())
+        assert float(out["args_l1"]) == pytest.approx(expected, abs=1e-6)
         assert float(out["total"]) == pytest.approx(float(out["command"] + 2 * out["args"] + out["args_l1"]), rel=1e-6)
     with pytest.raises(ValueError, match="args_l1_weight"):
         CADLoss(args_l1_weight=-1.0)
