@@ -134,7 +134,8 @@ def markdown(record: dict, command: str) -> str:
         f"{s['load_after']:.1f} (shared)",
         f"- command: `{command}`",
         f"- checkpoint: `{s['ckpt']}`",
-        f"- fixture: `python benchmarks/make_handheld_video.py -o {s['fixture']} --style {s['style']}` ({fx['program']['id']}, "
+        f"- fixture: `python benchmarks/make_handheld_video.py -o {s['fixture']} --style {s['style']} "
+        f"--seed {fx['program']['seed']} --index {fx['program']['index']}` ({fx['program']['id']}, "
         f"{fx['video']['frames']} frames of {fx['video']['width']}x{fx['video']['height']} at {fx['video']['fps']:g} "
         f"fps, style {s['style']}; pose noise {fx['pose_noise']['rotation_noise_deg']} deg rotation, "
         f"{100 * fx['pose_noise']['translation_noise']:g}% of the distance translation, in an SfM gauge of scale "
@@ -180,13 +181,19 @@ def main() -> None:
     parser.add_argument("--out", help="write the markdown record here")
     parser.add_argument("--picture", help="write the frames-and-reconstruction PNG here")
     parser.add_argument("--style", default="photo", help="the fixture's render style when one is made (default: photo)")
+    parser.add_argument("--seed", type=int, default=11,
+                        help="the synthetic stream of the fixture's part when one is made (default: 11, a stream no "
+                             "quickstart model trains on; 0 is the quickstart benchmark's, whose training programs "
+                             "the quickstart model's memory holds)")
+    parser.add_argument("--index", type=int, default=3, help="the part's index in that stream (default: 3)")
     options = parser.parse_args()
 
     load_before = os.getloadavg()[0]
     work = Path(options.work)
     fixture = Path(options.fixture) if options.fixture else work / "fixture"
     if not options.fixture:
-        load_script("make_handheld_video").make_fixture(fixture, style=options.style)
+        load_script("make_handheld_video").make_fixture(fixture, style=options.style, seed=options.seed,
+                                                         index=options.index)
     truth = np.load(fixture / "truth.npy")
     made = json.loads((fixture / "fixture.json").read_text())
     runs = {}

@@ -190,7 +190,7 @@ def make_fixture(out: str | Path, *, index: int = 3, seed: int = 11, frames: int
     write_our_cameras(out / "cameras.json", intrinsics[0], noisy, (width, height))
     np.save(out / "truth.npy", program.vector)
     (out / "fixture.json").write_text(json.dumps({
-        "program": {"id": program.id, "preset": preset, "features": program.features},
+        "program": {"id": program.id, "seed": seed, "index": index, "preset": preset, "features": program.features},
         "video": {"frames": frames, "width": width, "height": height, "fps": fps},
         "trajectory": trajectory.to_dict(), "style": views.record,
         "pose_noise": {"rotation_noise_deg": rotation_noise_deg, "translation_noise": translation_noise,

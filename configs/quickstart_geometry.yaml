@@ -34,6 +34,9 @@ model:
   # rendered at those cameras; of those whose silhouettes overlap the input's within 0.05 of the
   # best, the one the decoder finds most probable is kept, placed. On the harness it took the
   # median CD from 0.094 to 0.012 and the IoU from 0.315 to 0.607, retrieval's being 0.163 and
-  # 0.533 (benchmarks/results/geometry.md, "Render-and-compare")
+  # 0.533 (benchmarks/results/geometry.md, "Render-and-compare"). same_commands: the memory's 4
+  # nearest programs of the decoder's command sequence join the candidates and, within the margin,
+  # are kept first: on the 68 validation models ACC_cmd 0.458 -> 0.499 at the same IoU (0.619);
+  # 8 and 16 gain more ACC_cmd and lose IoU (geometry.md, "The decoder's commands")
   verifier: silhouette
-  verifier_kwargs: {retrieved: 8, margin: 0.05}
+  verifier_kwargs: {retrieved: 8, same_commands: 4, margin: 0.05}

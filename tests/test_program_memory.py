@@ -45,6 +45,22 @@ def test_memory_retrieves_the_matching_model_but_never_the_sample_itself() -> No
     assert ViewRetrieval(models).nearest(models[2].images[[1, 4]]) == 2
 
 
+def test_retrieval_by_command_sequence_keeps_the_similarity_order_among_programs_of_that_sequence() -> None:
+    models = parts(8)
+    memory = ProgramMemory(index_views=None)
+    memory.build(models)
+    views = as_float(models[2].images[[0, 3]])
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    sequence = models[5].cad[:, 0]
+    same = [i for i, m in enumerate(models) if len(m.cad) == len(sequence) and (m.cad[:, 0] == sequence).all()]
+    found, = memory.nearest_with_commands(views, mask, [sequence], k=len(models))
+    assert sorted(found) == same  # exactly the programs of that sequence (EOS-padded alike)
+    order = memory.similarity(views, mask)[0]
+    assert found == sorted(same, key=lambda i: -float(order[i]))
+    assert memory.nearest_with_commands(views, mask, [sequence], k=1) == [found[:1]]
+    assert memory.nearest_with_commands(views, mask, [np.array([0, 0, 0, 3])]) == [[]]  # no such program
+
+
 def test_padded_views_do_not_vote() -> None:
     models = parts()
     memory = ProgramMemory(index_views=None)

@@ -138,6 +138,8 @@ def test_a_verifier_that_retrieves_without_a_program_memory_is_refused_naming_bo
     with pytest.raises(ValueError, match="verifier_kwargs.retrieved=8.*program_memory is false"):
         tiny_module(verifier="silhouette", verifier_kwargs={"retrieved": 8})
     assert tiny_module(verifier="silhouette", verifier_kwargs={"retrieved": 0}).verifier is not None
+    with pytest.raises(ValueError, match="verifier_kwargs.same_commands=4.*program_memory is false"):
+        tiny_module(verifier="silhouette", verifier_kwargs={"retrieved": 0, "same_commands": 4})
     with pytest.raises(ValueError, match="min_views"):
         SilhouetteVerifier(min_views=1)
     with pytest.raises(ValueError, match="max_foreground"):
@@ -159,6 +161,28 @@ def test_the_decoders_likelihood_chooses_between_candidates_the_silhouettes_rate
             chosen[margin] = verdict.chosen
             assert verdict.scores[1] > verdict.scores[0]
     assert chosen == {0.0: 1, 1.0: 0}
+
+
+def test_with_same_commands_a_memory_program_of_the_decoders_sequence_is_kept_first_within_the_margin() -> None:
+    target = program_with_arc()
+    images, K, E, mesh, _ = views_of(target)
+    # a memory program of another command sequence, the decoder finds likeliest; and one of the
+    # decoder's sequence (the target itself), which the decoder finds least likely
+    other = next(v for v in (generate_program(s).to_vector() for s in range(300, 400))
+                 if len(v) != len(target) or (v[:, 0] != target[:, 0]).any())
+    mask = torch.ones(1, images.shape[1], dtype=torch.bool)
+    chosen = {}
+    with WorkerPool(workers=1) as pool:
+        for same_commands in (0, 1):
+            verifier = SilhouetteVerifier(retrieved=1, same_commands=same_commands, hull_resolution=32, margin=1.0)
+            verdict, = verifier.select([[target, other, target]], [[None, 4, 5]], [[-50.0, 0.0, -100.0]], images,
+                                       mask, mask, K, E, pool)
+            chosen[same_commands] = verdict.chosen
+    # without it the likelihood decides (the other program); with it the memory's program of the
+    # decoder's sequence, not the decoder's own draft of it
+    assert chosen == {0: 1, 1: 2}
+    with pytest.raises(ValueError, match="same_commands must be >= 0"):
+        SilhouetteVerifier(same_commands=-1)
 
 
 def test_a_model_whose_verifier_cannot_judge_an_input_reports_the_beams_choice() -> None:

@@ -222,9 +222,11 @@ class CadReconModule(pl.LightningModule):
         self.decoder = SequenceDecoder(latent_dim=latent_dim, retrieved_program=program_memory,
                                        **(decoder_kwargs or {}))
         self.verifier = VERIFIERS.build(verifier, **(verifier_kwargs or {})) if verifier else None
-        if self.verifier is not None and self.verifier.retrieved and not program_memory:
-            raise ValueError(f"model.verifier_kwargs.retrieved={self.verifier.retrieved} takes candidates from the "
-                             f"program memory, but model.program_memory is false (turn it on, or set retrieved: 0)")
+        for option in ("retrieved", "same_commands"):
+            if self.verifier is not None and getattr(self.verifier, option) and not program_memory:
+                raise ValueError(f"model.verifier_kwargs.{option}={getattr(self.verifier, option)} takes candidates "
+                                 f"from the program memory, but model.program_memory is false (turn it on, or set "
+                                 f"{option}: 0)")
         terms = losses if losses is not None else [{"name": "cad", "weight": 1.0},
                                                     {"name": "camera", "weight": 1.0}]
         if not camera_decoder:
@@ -428,11 +430,18 @@ class CadReconModule(pl.LightningModule):
 
         candidates = [[program] for program in decoded]
         memory_index: list[list[int | None]] = [[None] for _ in decoded]
+        rows: list[list[int]] = [[] for _ in decoded]
         if self.verifier.retrieved:
             nearest = self.program_memory.nearest(batch["images"], batch["view_mask"], k=self.verifier.retrieved)
-            for options, index, row in zip(candidates, memory_index, nearest.tolist()):
-                options.extend(cut_at_eos(self.program_memory.programs[m].long().cpu().numpy()) for m in row)
-                index.extend(row)
+            rows = nearest.tolist()
+        if self.verifier.same_commands:
+            matching = self.program_memory.nearest_with_commands(
+                batch["images"], batch["view_mask"], [program[:, 0] for program in decoded],
+                k=self.verifier.same_commands)
+            rows = [row + [m for m in extra if m not in row] for row, extra in zip(rows, matching)]
+        for options, index, row in zip(candidates, memory_index, rows):
+            options.extend(cut_at_eos(self.program_memory.programs[m].long().cpu().numpy()) for m in row)
+            index.extend(row)
         from cadrecon.cad.constrained import program_log_likelihood
 
         commands = out["command_logits"].detach().float().cpu().numpy()

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from cadrecon.cad.constants import MAX_TOTAL_LEN
+from cadrecon.cad.constants import EOS_IDX, MAX_TOTAL_LEN
 from cadrecon.cad.deepcad_io import pad_vector
 
 THUMBNAIL = 28
@@ -141,6 +141,16 @@ class ProgramMemory(nn.Module):
             self._unit = F.normalize(self.thumbnails.float(), dim=1)
         return self._unit
 
+    def similarity(self, images: Tensor, view_mask: Tensor) -> Tensor:
+        """images (B, S, 3, H, W) float in [0, 1], view_mask (B, S) -> (B, N) each row's similarity
+        to every stored model (:func:`model_similarity`)."""
+        if len(self) == 0:
+            raise RuntimeError("the program memory is empty: it is built from the training split when a fit "
+                               "starts, or comes with a checkpoint of a run that had one")
+        B, S = images.shape[:2]
+        query = F.normalize(view_thumbnails(images.flatten(0, 1), self.thumbnail), dim=1).view(B, S, -1)
+        return model_similarity(query, self._unit_thumbnails(), self.owners, len(self), view_mask)
+
     def nearest(self, images: Tensor, view_mask: Tensor, exclude: Sequence[str] | None = None, k: int = 1) -> Tensor:
         """images (B, S, 3, H, W) float in [0, 1], view_mask (B, S) -> (B, k) indices of the ``k``
         nearest stored models, nearest first; ``exclude``: per row, an id whose own program may
@@ -151,13 +161,31 @@ class ProgramMemory(nn.Module):
         if exclude is not None and len(self) == 1:
             raise RuntimeError("the program memory holds one model: nothing is left once a sample's own "
                                "program is excluded")
-        B, S = images.shape[:2]
-        query = F.normalize(view_thumbnails(images.flatten(0, 1), self.thumbnail), dim=1).view(B, S, -1)
-        scores = model_similarity(query, self._unit_thumbnails(), self.owners, len(self), view_mask)  # (B, N)
+        scores = self.similarity(images, view_mask)  # (B, N)
         if exclude is not None:
             own = torch.tensor([sample_key(i) for i in exclude], device=scores.device)
             scores = scores.masked_fill(self.keys[None, :] == own[:, None], float("-inf"))
         return scores.topk(min(k, len(self) - (exclude is not None)), dim=1).indices
+
+    def nearest_with_commands(self, images: Tensor, view_mask: Tensor, commands: Sequence[np.ndarray],
+                              k: int = 1) -> list[list[int]]:
+        """Per row, the ``k`` nearest stored models (as :meth:`nearest`) among those whose command
+        sequence is ``commands[row]`` (the command column of a program, EOS rows optional), nearest
+        first; fewer (or none) where fewer stored programs have that sequence."""
+        scores = self.similarity(images, view_mask)  # (B, N)
+        stored = self.programs[:, :, 0].long()  # (N, 60), EOS-padded
+        rows = []
+        for row, sequence in enumerate(commands):
+            sequence = np.asarray(sequence)[:MAX_TOTAL_LEN]
+            wanted = torch.full((MAX_TOTAL_LEN,), EOS_IDX, dtype=stored.dtype, device=stored.device)
+            wanted[:len(sequence)] = torch.from_numpy(sequence.astype(np.int64))
+            same = (stored == wanted).all(1)
+            if not same.any():
+                rows.append([])
+                continue
+            masked = scores[row].masked_fill(~same, float("-inf"))
+            rows.append(masked.topk(min(k, int(same.sum()))).indices.tolist())
+        return rows
 
     @torch.no_grad()
     def forward(self, images: Tensor, view_mask: Tensor, exclude: Sequence[str] | None = None) -> Tensor:

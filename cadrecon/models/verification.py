@@ -4,15 +4,19 @@ solid, placed where the input's silhouettes put the part, covers those silhouett
 Beyond the paper. A posed video says more about the part than any one decoded program uses: its
 silhouettes from known cameras carve a visual hull, whose box is where the part is and how big
 it is, and they judge any candidate solid seen from the same cameras. The decoder and the program
-memory propose (the constrained beam's programs, and the memory's ``retrieved`` training programs
-whose views look most like the input's); :class:`SilhouetteVerifier` builds each candidate in the
+memory propose (the constrained beam's programs, the memory's ``retrieved`` training programs
+whose views look most like the input's, and its ``same_commands`` nearest training programs of the
+decoder's command sequence); :class:`SilhouetteVerifier` builds each candidate in the
 kernel, moves and scales it as a whole onto the hull's box (:mod:`cadrecon.cad.placement`),
 renders its silhouette at the input cameras and scores how its silhouettes overlap the input's
 (mean IoU over the views). Candidates within ``margin`` of the best score count as equally good
 (the hull's and the rasteriser's errors are of that order); among them the one the decoder
 finds most probable (:func:`cadrecon.cad.constrained.program_log_likelihood`, from the input's
 own logits) is kept, so the silhouettes say what shape and the learned model decides between
-shapes they cannot tell apart. The kept program is the placed one.
+shapes they cannot tell apart; with ``same_commands``, a training program of the decoder's
+command sequence is kept first among them (the decoder names the commands more often than the
+lookup does, and a real program of that sequence has coherent arguments where the decoder's own
+draft often has not). The kept program is the placed one.
 
 What it needs: views whose background can be told from the part (the benchmark's white
 background, or ``reconstruct``'s background-removed views), and at least
@@ -118,6 +122,12 @@ def silhouette_mesh(vec: np.ndarray):
     return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int32)
 
 
+def _same_commands(vec: np.ndarray, commands: np.ndarray) -> bool:
+    """Whether program ``vec`` has the command sequence ``commands`` (both cut at EOS alike)."""
+    own = np.asarray(vec)[:, 0]
+    return len(own) == len(commands) and bool((own == commands).all())
+
+
 def _mesh_task(task: tuple[object, np.ndarray]):
     return silhouette_mesh(task[1])
 
@@ -142,6 +152,13 @@ class SilhouetteVerifier:
     """Module doc. Args:
         retrieved: program-memory candidates per input (top by thumbnail similarity), beside the
             decoder's beam; 0 verifies the beam alone.
+        same_commands: further program-memory candidates per input, the nearest by thumbnail
+            among the training programs whose command sequence is the decoder's, and, within the
+            margin, candidates with the decoder's command sequence are kept first (then the
+            likelihood decides). The decoder says which commands more often than the lookup
+            does, the silhouettes which shape: so they choose the arguments among real programs
+            of the decoder's sequence, where one matches the input as well as any other
+            candidate. 0: neither.
         hull_resolution: the visual hull's grid per axis.
         min_views: views with cameras needed to carve a hull.
         margin: silhouette IoU below the best within which candidates count as equally good and
@@ -151,10 +168,12 @@ class SilhouetteVerifier:
         renderer: the renderer of the candidates' silhouettes (``cadrecon.render`` name).
     """
 
-    def __init__(self, retrieved: int = 8, hull_resolution: int = 64, min_views: int = 2,
+    def __init__(self, retrieved: int = 8, same_commands: int = 0, hull_resolution: int = 64, min_views: int = 2,
                  margin: float = 0.05, max_foreground: float = 0.9, renderer: str = "egl") -> None:
         if retrieved < 0:
             raise ValueError(f"verifier retrieved must be >= 0, got {retrieved}")
+        if same_commands < 0:
+            raise ValueError(f"verifier same_commands must be >= 0, got {same_commands}")
         if hull_resolution < 8:
             raise ValueError(f"verifier hull_resolution must be >= 8, got {hull_resolution}")
         if min_views < 2:
@@ -164,6 +183,7 @@ class SilhouetteVerifier:
         if not 0.0 < max_foreground <= 1.0:
             raise ValueError(f"verifier max_foreground must be in (0, 1], got {max_foreground}")
         self.retrieved = retrieved
+        self.same_commands = same_commands
         self.max_foreground = max_foreground
         self.margin = margin
         self.hull_resolution = hull_resolution
@@ -256,6 +276,8 @@ class SilhouetteVerifier:
                 verdicts.append(fallback)
                 continue
             equal = [k for k, score in enumerate(scores) if score >= 0 and score >= top - self.margin]
-            kept = max(equal, key=lambda k: (likelihoods[b][k], scores[k]))
+            commands = np.asarray(options[0])[:, 0]
+            kept = max(equal, key=lambda k: (self.same_commands > 0 and memory_index[b][k] is not None
+                                             and _same_commands(options[k], commands), likelihoods[b][k], scores[k]))
             verdicts.append(Verdict(placed_programs[kept], kept, True, tuple(scores)))
         return verdicts
