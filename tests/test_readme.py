@@ -85,3 +85,39 @@ def test_every_relative_link_of_the_readme_and_docs_resolves():
             elif anchor and file.suffix == ".md" and anchor not in _anchors(file):
                 broken.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
     assert not broken, broken
+
+
+def _table_rows(text: str) -> dict[str, list[str]]:
+    """The rows of the first markdown table in ``text``: label -> cells, bold marks removed."""
+    rows: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        if line.startswith("|"):
+            cells = [cell.strip().replace("**", "") for cell in line.strip().strip("|").split("|")]
+            if not set(cells[1] if len(cells) > 1 else "") <= set("-: "):
+                rows[cells[0]] = cells[1:]
+        elif rows:
+            break
+    return rows
+
+
+def test_the_readmes_quickstart_table_is_the_newest_results_entry():
+    """The README copies the quickstart's numbers from benchmarks/results/quickstart.md: they must
+    be the newest entry's (its first ``## `` section), cell for cell, in the columns it shows."""
+    readme = README.read_text()
+    results = (ROOT / "benchmarks" / "results" / "quickstart.md").read_text()
+    newest = results.split("\n## ", 2)[1]
+    title = newest.splitlines()[0]
+    named = re.search(r"\s+".join(map(re.escape, f'"{title}"'.split())), readme)  # wrapped anywhere
+    assert named, f"the README does not name the newest entry, {title!r}"
+    shown = readme[named.end():]
+    header = next(line for line in shown.splitlines() if line.startswith("|"))
+    columns = [c.strip() for c in header.strip().strip("|").split("|")][1:]
+    entry_header = next(line for line in newest.splitlines() if line.startswith("|"))
+    entry_columns = [c.strip() for c in entry_header.strip().strip("|").split("|")][1:]
+    entry = _table_rows(newest)
+    copied = _table_rows(shown)
+    assert copied, "no quickstart table after the entry's name in the README"
+    for label, cells in copied.items():
+        assert label in entry, f"README row {label!r} is not a row of the newest entry"
+        for column, cell in zip(columns, cells):
+            assert cell == entry[label][entry_columns.index(column)], (label, column)

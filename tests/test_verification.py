@@ -95,6 +95,24 @@ def test_the_verifier_keeps_the_input_part_and_places_it_where_the_input_has_it(
     assert np.abs(placed.bounds - mesh.bounds).max() < 0.1 * mesh.extents.max()
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_placing_hull_on_hull_removes_the_hulls_excess_over_the_parts_box(seed: int) -> None:
+    # scenes where the input's hull box is 5-11% larger than the part's: the first placement
+    # inherits that, the refined one (the candidate's own hull onto the input's) does not
+    target = generate_program(seed + 10).to_vector()
+    images, K, E, mesh, _ = views_of(target, seed=seed)
+    displaced = similarity_transformed(target, np.array([0.2, 0.1, -0.1]), 0.5)
+    mask = torch.ones(1, images.shape[1], dtype=torch.bool)
+    error = {}
+    with WorkerPool(workers=1) as pool:
+        for refine in (False, True):
+            verifier = SilhouetteVerifier(retrieved=0, refine_placement=refine)
+            verdict, = verifier.select([[displaced]], [[None]], [[0.0]], images, mask, mask, K, E, pool)
+            placed = program_mesh(verdict.program)
+            error[refine] = float(np.abs(placed.extents / mesh.extents - 1).max())
+    assert error[False] > 0.05 and error[True] < 0.03, error
+
+
 def test_an_input_without_cameras_a_background_or_a_buildable_candidate_keeps_the_decoders_first_program() -> None:
     target = program_with_arc()
     images, K, E, _, _ = views_of(target)

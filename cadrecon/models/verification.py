@@ -165,11 +165,14 @@ class SilhouetteVerifier:
             the decoder's likelihood chooses (0: the best silhouettes always win).
         max_foreground: the mean share of pixels the silhouettes may cover; more means the
             background is not the white one the masks assume, and the input is not verified.
+        refine_placement: place the kept program again, its own visual hull's box onto the
+            input's (:meth:`_refined`), which removes the hull's excess over the part's box.
         renderer: the renderer of the candidates' silhouettes (``cadrecon.render`` name).
     """
 
     def __init__(self, retrieved: int = 8, same_commands: int = 0, hull_resolution: int = 64, min_views: int = 2,
-                 margin: float = 0.05, max_foreground: float = 0.9, renderer: str = "egl") -> None:
+                 margin: float = 0.05, max_foreground: float = 0.9, refine_placement: bool = True,
+                 renderer: str = "egl") -> None:
         if retrieved < 0:
             raise ValueError(f"verifier retrieved must be >= 0, got {retrieved}")
         if same_commands < 0:
@@ -184,6 +187,7 @@ class SilhouetteVerifier:
             raise ValueError(f"verifier max_foreground must be in (0, 1], got {max_foreground}")
         self.retrieved = retrieved
         self.same_commands = same_commands
+        self.refine_placement = refine_placement
         self.max_foreground = max_foreground
         self.margin = margin
         self.hull_resolution = hull_resolution
@@ -215,12 +219,17 @@ class SilhouetteVerifier:
                 self._memory_meshes[memory_index[candidate]] = meshes[candidate]
         return meshes
 
-    def _silhouette_iou(self, vertices: np.ndarray, faces: np.ndarray, masks: np.ndarray,
-                        intrinsics: np.ndarray, extrinsics: np.ndarray) -> float:
+    def _silhouettes(self, vertices: np.ndarray, faces: np.ndarray, intrinsics: np.ndarray,
+                     extrinsics: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """A mesh seen by the cameras -> (S, H, W) bool silhouettes."""
         import trimesh
 
         mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-        drawn = self.renderer().render(mesh, intrinsics, extrinsics, masks.shape[1:]).mask
+        return self.renderer().render(mesh, intrinsics, extrinsics, size).mask
+
+    def _silhouette_iou(self, vertices: np.ndarray, faces: np.ndarray, masks: np.ndarray,
+                        intrinsics: np.ndarray, extrinsics: np.ndarray) -> float:
+        drawn = self._silhouettes(vertices, faces, intrinsics, extrinsics, masks.shape[1:])
         overlap = (drawn & masks).sum((1, 2))
         union = (drawn | masks).sum((1, 2))
         return float((overlap / np.maximum(union, 1)).mean())
@@ -257,20 +266,21 @@ class SilhouetteVerifier:
             if box is None:
                 verdicts.append(fallback)
                 continue
-            scores, placed_programs = [], []
+            scores, placed_programs, placements = [], [], []
             for vec, mesh in zip(options, own):
-                score, placed = -1.0, None
+                score, placed, placement = -1.0, None, None
                 if mesh is not None:
                     vertices, faces = mesh
-                    translation, scale = box_placement(np.stack([vertices.min(0), vertices.max(0)]), *box)
+                    placement = box_placement(np.stack([vertices.min(0), vertices.max(0)]), *box)
                     try:
-                        placed = similarity_transformed(np.asarray(vec), translation, scale)
+                        placed = similarity_transformed(np.asarray(vec), *placement)
                     except (CadError, ValueError):
                         placed = None
                     if placed is not None:
-                        score = self._silhouette_iou(scale * (vertices + translation), faces, masks, K, E)
+                        score = self._silhouette_iou(placement[1] * (vertices + placement[0]), faces, masks, K, E)
                 scores.append(score)
                 placed_programs.append(placed)
+                placements.append(placement)
             top = max(scores)
             if top < 0:
                 verdicts.append(fallback)
@@ -279,5 +289,34 @@ class SilhouetteVerifier:
             commands = np.asarray(options[0])[:, 0]
             kept = max(equal, key=lambda k: (self.same_commands > 0 and memory_index[b][k] is not None
                                              and _same_commands(options[k], commands), likelihoods[b][k], scores[k]))
-            verdicts.append(Verdict(placed_programs[kept], kept, True, tuple(scores)))
+            program = placed_programs[kept]
+            refined = self._refined(options[kept], own[kept], placements[kept], box, K, E, masks.shape[1:]) \
+                if self.refine_placement else None
+            if refined is not None:
+                program = refined
+            verdicts.append(Verdict(program, kept, True, tuple(scores)))
         return verdicts
+
+    def _refined(self, vec: np.ndarray, mesh: tuple[np.ndarray, np.ndarray], placement: tuple[np.ndarray, float],
+                 box: tuple[np.ndarray, np.ndarray], K: np.ndarray, E: np.ndarray, size: tuple[int, int]):
+        """The kept program placed again so that *its own* visual hull box, carved from its
+        silhouettes at the same cameras, is the input's: a hull's box is larger than the part's
+        where no view looks along the part's faces (8 views around a box leave an octagon), and
+        the same cameras make the same excess on the candidate, so matching hull to hull cancels
+        it. None where the candidate's hull or the new placement fails (the first placement stays)."""
+        from cadrecon.cad.errors import CadError
+        from cadrecon.cad.placement import similarity_transformed
+
+        vertices, faces = mesh
+        translation, scale = placement
+        drawn = self._silhouettes(scale * (vertices + translation), faces, K, E, size)
+        own_box = visual_hull_box(drawn, K, E, self.hull_resolution)
+        if own_box is None:
+            return None
+        centre, extents = own_box
+        shift, rescale = box_placement(np.stack([centre - extents / 2, centre + extents / 2]), *box)
+        # scale' * (x + t') = rescale * (scale * (x + translation) + shift)
+        try:
+            return similarity_transformed(np.asarray(vec), translation + shift / scale, scale * rescale)
+        except (CadError, ValueError):
+            return None
