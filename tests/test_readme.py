@@ -88,16 +88,14 @@ def test_every_relative_link_of_the_readme_and_docs_resolves():
 
 
 def _table_rows(text: str) -> dict[str, list[str]]:
-    """The rows of the first markdown table in ``text``: label -> cells, bold marks removed."""
-    rows: dict[str, list[str]] = {}
+    """The body rows of the first markdown table in ``text``: label -> cells, bold marks removed."""
+    lines = []
     for line in text.splitlines():
         if line.startswith("|"):
-            cells = [cell.strip().replace("**", "") for cell in line.strip().strip("|").split("|")]
-            if not set(cells[1] if len(cells) > 1 else "") <= set("-: "):
-                rows[cells[0]] = cells[1:]
-        elif rows:
+            lines.append([cell.strip().replace("**", "") for cell in line.strip().strip("|").split("|")])
+        elif lines:
             break
-    return rows
+    return {cells[0]: cells[1:] for cells in lines[2:]}  # after the header and the --- row
 
 
 def test_the_readmes_quickstart_table_is_the_newest_results_entry():
