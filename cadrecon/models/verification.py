@@ -154,11 +154,12 @@ class SilhouetteVerifier:
             decoder's beam; 0 verifies the beam alone.
         same_commands: further program-memory candidates per input, the nearest by thumbnail
             among the training programs whose command sequence is the decoder's, and, within the
-            margin, candidates with the decoder's command sequence are kept first (then the
+            margin, memory programs of the decoder's command sequence are kept first (then the
             likelihood decides). The decoder says which commands more often than the lookup
             does, the silhouettes which shape: so they choose the arguments among real programs
             of the decoder's sequence, where one matches the input as well as any other
-            candidate. 0: neither.
+            candidate. The decoder's own program gets no such preference: its arguments are its
+            weakest part (benchmarks/results/geometry.md, "The decoder's commands"). 0: neither.
         hull_resolution: the visual hull's grid per axis.
         min_views: views with cameras needed to carve a hull.
         margin: silhouette IoU below the best within which candidates count as equally good and
